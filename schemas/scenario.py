@@ -1,0 +1,241 @@
+"""Scenario configuration: frozen structs decoded from a TOML file.
+
+A scenario fixes everything a run needs: the domain and grid, the flow, the plume, the robots, their
+law and gains, and the clock. The command line may override a few fields (`with_overrides`).
+Bad files and values raise `ScenarioError` with one line naming the field.
+"""
+
+from __future__ import annotations
+
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+from msgspec import Meta
+
+Positive = Annotated[float, Meta(gt=0.0)]
+NonNegative = Annotated[float, Meta(ge=0.0)]
+Point = tuple[float, float]
+
+
+class ScenarioError(ValueError):
+    """A scenario file or value that cannot be used; the message is one line naming the field."""
+
+
+class _Conf(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class Domain(_Conf):
+    """Rectangle [x0, x1] x [y0, y1] split into nx x ny finite-volume cells."""
+
+    x: Point = (0.0, 20.0)
+    y: Point = (0.0, 10.0)
+    nx: Annotated[int, Meta(ge=8, le=4096)] = 200
+    ny: Annotated[int, Meta(ge=8, le=4096)] = 100
+
+    def __post_init__(self) -> None:
+        if not self.x[1] > self.x[0]:
+            raise ValueError("domain.x must be increasing")
+        if not self.y[1] > self.y[0]:
+            raise ValueError("domain.y must be increasing")
+
+    def contains(self, p: Point) -> bool:
+        return self.x[0] <= p[0] <= self.x[1] and self.y[0] <= p[1] <= self.y[1]
+
+
+class Flow(_Conf):
+    """The advecting velocity.
+
+    kind = "uniform": v = velocity everywhere (the puff verification case).
+    kind = "navier-stokes": incompressible flow in a closed box whose walls slide tangentially
+      (u on the north and south walls, v on the east and west walls), viscosity 1/re.
+      steady = true: solved once to its steady state (cached on disk), then frozen.
+      steady = false: the flow evolves from rest along with the plume.
+    kind = "none": v = 0.
+    """
+
+    kind: Literal["uniform", "navier-stokes", "none"] = "none"
+    velocity: Point = (0.0, 0.0)
+    steady: bool = True
+    re: Positive = 100.0
+    u_north: float = 0.0
+    u_south: float = 0.0
+    v_east: float = 0.0
+    v_west: float = 0.0
+    steady_tol: Positive = 1e-6
+    max_time: Positive = 200.0
+
+
+class Puff(_Conf):
+    """Initial Gaussian puff c = amplitude * exp(-|x - center|^2 / (2 sigma^2))."""
+
+    center: Point
+    sigma: Positive
+    amplitude: Positive = 1.0
+
+
+class Plume(_Conf):
+    """Advection-diffusion (1): dc/dt + v . grad c = k laplacian c, fixed c at the sources."""
+
+    k: Positive = 0.5
+    sources: tuple[Point, ...] = ()
+    source_c: Positive = 3.0
+    source_radius: Positive = 0.25
+    puff: Puff | None = None
+
+
+class Noise(_Conf):
+    """Additive Gaussian sensor noise (Remark 5): standard deviations."""
+
+    c: NonNegative = 0.0
+    grad_c: NonNegative = 0.0
+    laplacian_c: NonNegative = 0.0
+    v: NonNegative = 0.0
+
+
+class Deploy(_Conf):
+    """Where robots start at t_deploy.
+
+    kind = "arc": evenly on an arc of `radius` about `center` from angle `start` to `stop` (degrees);
+    kind = "line": evenly on the segment from `start_point` to `end_point`;
+    kind = "front": evenly on a short arc of the c = c0 front nearest `center`, offset outward by `offset`.
+    """
+
+    kind: Literal["arc", "line", "front"] = "arc"
+    center: Point = (10.0, 5.0)
+    radius: Positive = 1.0
+    start: float = 0.0
+    stop: float = 90.0
+    start_point: Point = (0.0, 0.0)
+    end_point: Point = (1.0, 0.0)
+    offset: float = 0.0
+    arc_length: Positive = 2.0
+    heading: float = 0.0
+
+
+class Control(_Conf):
+    """Law and gains of Sections III-IV, named as in the paper."""
+
+    law: Literal["default", "paper"] = "default"
+    c0: Positive = 0.1
+    k4: float = 3.0            # patrol speed of robot 1 (robot n gets -k4); single robot: v_d
+    k3: Positive = 5.0         # fixed observer gain (law "paper")
+    k2: Positive = 1.0         # Remark 3 adaptive gain numerator (law "default")
+    adaptive_k3: bool = True   # Remark 3 on/off
+    k5: Positive = 5.0
+    k6: Positive = 5.0
+    k7: Positive = 20.0
+    l_dis: Positive = 2.0
+    t_switch: NonNegative = 6.0
+    k_theta: NonNegative = 4.0  # heading law: theta' = k_theta * wrap(atan2(u) - theta)
+    v_max: Positive | None = None
+    climb_speed: Positive = 1.0
+    grad_min: Positive = 1e-3
+
+
+class Robots(_Conf):
+    count: Annotated[int, Meta(ge=0, le=10000)] = 0
+    deploy: Deploy = Deploy()
+    control: Control = Control()
+    noise: Noise = Noise()
+
+
+class Clock(_Conf):
+    dt: Positive = 0.01
+    t_deploy: NonNegative = 0.0
+    t_end: Positive = 12.0
+    deadline: Positive = 5.0  # seconds of wall time a step may take before the coordinator names the late
+
+    def __post_init__(self) -> None:
+        if self.t_end <= self.t_deploy:
+            raise ValueError("clock.t_end must be after clock.t_deploy")
+
+    @property
+    def steps(self) -> int:
+        """Number of robot steps from t_deploy to t_end."""
+        return round((self.t_end - self.t_deploy) / self.dt)
+
+
+class Scenario(_Conf):
+    name: str
+    description: str = ""
+    seed: int = 0
+    domain: Domain = Domain()
+    flow: Flow = Flow()
+    plume: Plume = Plume()
+    robots: Robots = Robots()
+    clock: Clock = Clock()
+
+    def __post_init__(self) -> None:
+        for i, s in enumerate(self.plume.sources):
+            if not self.domain.contains(s):
+                raise ValueError(f"plume.sources[{i}] = {list(s)} lies outside the domain")
+        if self.plume.puff is not None and not self.domain.contains(self.plume.puff.center):
+            raise ValueError("plume.puff.center lies outside the domain")
+        for name in ("x", "y"):
+            lo, hi = getattr(self.domain, name)
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise ValueError(f"domain.{name} must be finite")
+
+
+BUILTIN = ("puff", "cavity-re100", "paper-single", "paper-multi")
+
+
+def _decode(data: bytes | str, origin: str) -> Scenario:
+    try:
+        return msgspec.toml.decode(data, type=Scenario)
+    except msgspec.ValidationError as e:
+        raise ScenarioError(f"{origin}: {_field_message(e)}") from None
+    except msgspec.DecodeError as e:
+        raise ScenarioError(f"{origin}: not valid TOML ({e})") from None
+
+
+def _field_message(e: msgspec.ValidationError) -> str:
+    """msgspec says 'Expected `float` > 0.0 - at `$.plume.k`'; say 'plume.k: expected ...'."""
+    text = str(e)
+    if " - at `$." in text:
+        what, _, where = text.partition(" - at `$.")
+        return f"{where.rstrip('`')}: {what[0].lower()}{what[1:]}"
+    return text
+
+
+def load(name_or_path: str | Path) -> Scenario:
+    """Load a built-in scenario by name or a TOML file by path."""
+    s = str(name_or_path)
+    if s in BUILTIN:
+        data = resources.files("schemas").joinpath("scenarios", f"{s}.toml").read_bytes()
+        return _decode(data, s)
+    p = Path(s)
+    if not p.exists():
+        raise ScenarioError(f"scenario {s!r}: no such built-in ({', '.join(BUILTIN)}) and no such file")
+    try:
+        data = p.read_bytes()
+    except OSError as e:
+        raise ScenarioError(f"scenario {s!r}: cannot read ({e.strerror})") from None
+    return _decode(data, str(p))
+
+
+def with_overrides(sc: Scenario, *, robots: int | None = None, law: str | None = None,
+                   seed: int | None = None, t_end: float | None = None) -> Scenario:
+    """Apply command-line overrides, re-validating the result."""
+    raw = msgspec.to_builtins(sc)
+    if robots is not None:
+        raw["robots"]["count"] = robots
+    if law is not None:
+        raw["robots"]["control"]["law"] = law
+    if seed is not None:
+        raw["seed"] = seed
+    if t_end is not None:
+        raw["clock"]["t_end"] = t_end
+    try:
+        return msgspec.convert(raw, type=Scenario)
+    except msgspec.ValidationError as e:
+        raise ScenarioError(f"{sc.name}: {_field_message(e)}") from None
+
+
+def to_toml_dict(sc: Scenario) -> dict:
+    """The scenario as plain data (for MCAP metadata and the recording's reproduction line)."""
+    return msgspec.to_builtins(sc)
