@@ -34,6 +34,11 @@ class Keys:
     def truth(self) -> str:
         return f"{self.prefix}/env/truth"
 
+    @property
+    def field(self) -> str:
+        """FieldSnapshot messages."""
+        return f"{self.prefix}/env/field"
+
     def sensors(self, i: int) -> str:
         return f"{self.prefix}/robot/{i}/sensors"
 

@@ -102,6 +102,24 @@ class Truth(_Msg):
     c0: float
 
 
+class FieldSnapshot(_Msg):
+    """Environment -> recorder: the concentration field at `step`, every `clock.field_every` seconds.
+
+    `c` is float32 little-endian, shape (ny, nx), row-major: c[j, i] at the cell centre
+    (x0 + (i + 0.5) hx, y0 + (j + 0.5) hy). msgspec carries bytes as base64 in JSON.
+    """
+
+    step: int
+    t: float
+    x0: float
+    y0: float
+    hx: float
+    hy: float
+    nx: int
+    ny: int
+    c: bytes
+
+
 class Errors(_Msg):
     """The paper's two indices at `step` (Section V.C), for plotting while replaying."""
 
@@ -122,7 +140,7 @@ class Diagnostic(_Msg):
     detail: str = ""
 
 
-ALL = (Tick, EnvDone, Sensors, Command, NeighbourMsg, Topology, Stop, Truth, Errors, Diagnostic)
+ALL = (Tick, EnvDone, Sensors, Command, NeighbourMsg, Topology, Stop, Truth, FieldSnapshot, Errors, Diagnostic)
 
 _encoder = msgspec.json.Encoder()
 

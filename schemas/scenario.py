@@ -148,6 +148,7 @@ class Clock(_Conf):
     t_deploy: NonNegative = 0.0
     t_end: Positive = 12.0
     deadline: Positive = 5.0  # seconds of wall time a step may take before the coordinator names the late
+    field_every: Positive = 0.25  # simulated seconds between recorded field snapshots
 
     def __post_init__(self) -> None:
         if self.t_end <= self.t_deploy:
