@@ -6,6 +6,8 @@ Robot i publishes only `robot/i/cmd` and `robot/i/to/j` for its current neighbou
 
 from __future__ import annotations
 
+from schemas import messages as m
+
 DEFAULT_PREFIX = "plume"
 
 
@@ -21,9 +23,12 @@ class Keys:
         return f"{self.prefix}/clock/tick"
 
     @property
-    def control(self) -> str:
-        """Topology and Stop messages."""
-        return f"{self.prefix}/clock/control"
+    def topology(self) -> str:
+        return f"{self.prefix}/clock/topology"
+
+    @property
+    def stop(self) -> str:
+        return f"{self.prefix}/clock/stop"
 
     # environment
     @property
@@ -57,6 +62,11 @@ class Keys:
         """What robot `receiver` subscribes to for its neighbours' messages."""
         return f"{self.prefix}/robot/*/to/{receiver}"
 
+    @property
+    def scenario(self) -> str:
+        """Queryable of the coordinator: the run's scenario as JSON (so a remote agent needs only --connect)."""
+        return f"{self.prefix}/clock/scenario"
+
     # everyone
     @property
     def errors(self) -> str:
@@ -69,6 +79,41 @@ class Keys:
     @property
     def everything(self) -> str:
         return f"{self.prefix}/**"
+
+    def stats(self, source: str) -> str:
+        return f"{self.prefix}/stats/{source}"
+
+    def kind_of(self, key: str) -> type | None:
+        """The message type carried on a key, or None for a key that is not ours."""
+        if not key.startswith(self.prefix + "/"):
+            return None
+        parts = key[len(self.prefix) + 1:].split("/")
+        match parts:
+            case ["clock", "tick"]:
+                return m.Tick
+            case ["clock", "topology"]:
+                return m.Topology
+            case ["clock", "stop"]:
+                return m.Stop
+            case ["env", "done"]:
+                return m.EnvDone
+            case ["env", "truth"]:
+                return m.Truth
+            case ["env", "field"]:
+                return m.FieldSnapshot
+            case ["robot", _, "sensors"]:
+                return m.Sensors
+            case ["robot", _, "cmd"]:
+                return m.Command
+            case ["robot", _, "to", _]:
+                return m.NeighbourMsg
+            case ["analysis", "errors"]:
+                return m.Errors
+            case ["diagnostics"]:
+                return m.Diagnostic
+            case ["stats", _]:
+                return m.Stats
+        return None
 
     def alive(self, role: str, i: int | None = None) -> str:
         """Liveliness token of a process: role is env | coordinator | recorder | robot."""

@@ -140,7 +140,16 @@ class Diagnostic(_Msg):
     detail: str = ""
 
 
-ALL = (Tick, EnvDone, Sensors, Command, NeighbourMsg, Topology, Stop, Truth, FieldSnapshot, Errors, Diagnostic)
+class Stats(_Msg):
+    """Any process -> recorder, last thing before it exits: what it published and received, per key."""
+
+    source: str
+    published: dict[str, int]
+    received: dict[str, int]
+    dropped: dict[str, int] = {}
+
+
+ALL = (Tick, EnvDone, Sensors, Command, NeighbourMsg, Topology, Stop, Truth, FieldSnapshot, Errors, Diagnostic, Stats)
 
 _encoder = msgspec.json.Encoder()
 

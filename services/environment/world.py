@@ -1,0 +1,143 @@
+"""The environment's ground truth: flow, concentration field and robot poses (no bus code).
+
+One `World` is the single owner of the truth in a run. Each step k (time t_k = t_deploy + k dt):
+  1. `observe(k)`  -> the ground truth of step k and every robot's own sensors (Assumption 1);
+  2. `apply(cmds)` -> integrates the kinematics (2) with the body-frame commands tau of step k, in robot order;
+  3. `advance()`   -> moves the flow and the concentration (1) on by dt.
+The in-process reference (`plume-sim`) and the field server (`plume-env`) call exactly these.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from schemas.messages import Command, FieldSnapshot, Sensors, Truth
+from schemas.scenario import Deploy, Scenario
+from services.environment.flow import make_flow
+from services.environment.grid import Grid
+from services.environment.sensors import FieldSampler, Sample, add_noise
+from services.environment.transport import Transport
+
+
+def deploy_positions(d: Deploy, n: int) -> np.ndarray:
+    """Initial robot positions (n, 2) in chain order: evenly on a segment or an arc."""
+    if n == 0:
+        return np.zeros((0, 2))
+    s = np.linspace(0.0, 1.0, n) if n > 1 else np.zeros(1)
+    if d.kind == "line":
+        a, b = np.asarray(d.start_point), np.asarray(d.end_point)
+        return a + s[:, None] * (b - a)
+    if d.kind == "arc":
+        ang = np.radians(d.start + s * (d.stop - d.start))
+        return np.asarray(d.center) + d.radius * np.column_stack([np.cos(ang), np.sin(ang)])
+    raise ValueError(f"robots.deploy.kind = {d.kind!r} is not supported")
+
+
+def rotation(theta: np.ndarray) -> np.ndarray:
+    """R(theta) of eq. (2), shape (n, 2, 2)."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+class World:
+    """Flow + plume + robots of one scenario; robots are deployed at t_deploy."""
+
+    def __init__(self, sc: Scenario) -> None:
+        self.sc = sc
+        self.grid = Grid.from_domain(sc.domain)
+        self.flow = make_flow(sc)
+        self.transport = Transport(self.grid, sc.plume)
+        self.dt = sc.clock.dt
+        self.c = self.transport.initial()
+        self.field_steps = 0  # field steps of dt taken since t = 0
+        n = sc.robots.count
+        self.ids: list[int] = list(range(1, n + 1))
+        self.x = deploy_positions(sc.robots.deploy, n)
+        self.theta = np.full(n, math.radians(sc.robots.deploy.heading))
+        self.v_max = sc.robots.control.v_max
+        self.clamped = 0  # commands the world had to cap at v_max (the agent should have)
+        self.spin_up()
+
+    @property
+    def t(self) -> float:
+        return self.field_steps * self.dt
+
+    @property
+    def deploy_steps(self) -> int:
+        return round(self.sc.clock.t_deploy / self.dt)
+
+    def spin_up(self) -> None:
+        """The sources act from t = 0; robots arrive at t_deploy."""
+        while self.field_steps < self.deploy_steps:
+            self.advance()
+
+    def step_time(self, k: int) -> float:
+        return self.sc.clock.t_deploy + k * self.dt
+
+    def sampler(self) -> FieldSampler:
+        return FieldSampler(self.grid, self.c, self.flow.velocity())
+
+    def observe(self, k: int) -> tuple[Truth, list[Sensors]]:
+        """Ground truth and sensor readings of step k (robots in id order)."""
+        if k != self.field_steps - self.deploy_steps:
+            raise RuntimeError(f"world is at field step {self.field_steps}, cannot observe step {k}")
+        t = self.step_time(k)
+        sample = self.sampler().sample(self.x) if self.ids else None
+        truth = Truth(step=k, t=t, ids=list(self.ids), x=[(float(a), float(b)) for a, b in self.x],
+                      theta=[float(a) for a in self.theta],
+                      c=[] if sample is None else [float(a) for a in sample.c], c0=self.sc.robots.control.c0)
+        return truth, self._sensors(k, t, sample)
+
+    def _sensors(self, k: int, t: float, sample: Sample | None) -> list[Sensors]:
+        out = []
+        noise = self.sc.robots.noise
+        for j, rid in enumerate(self.ids):
+            s = sample.row(j)
+            if noise.c or noise.grad_c or noise.laplacian_c or noise.v:
+                s = add_noise(s, noise, np.random.default_rng([self.sc.seed, k, rid]))
+            out.append(Sensors(step=k, t=t, id=rid, x=(float(self.x[j, 0]), float(self.x[j, 1])),
+                               theta=float(self.theta[j]), c=float(s.c[0]),
+                               grad_c=(float(s.grad_c[0, 0]), float(s.grad_c[0, 1])),
+                               laplacian_c=float(s.laplacian_c[0]),
+                               v=(float(s.v[0, 0]), float(s.v[0, 1]))))
+        return out
+
+    def apply(self, cmds: Sequence[Command]) -> None:
+        """Integrate (2) over dt with each robot's tau and yaw rate r (explicit Euler, robot order)."""
+        by_id = {c.id: c for c in cmds}
+        if sorted(by_id) != self.ids:
+            raise ValueError(f"commands for {sorted(by_id)} but robots are {self.ids}")
+        tau = np.array([by_id[i].tau for i in self.ids], dtype=float).reshape(-1, 2)
+        r = np.array([by_id[i].r for i in self.ids], dtype=float)
+        if self.v_max is not None:
+            speed = np.hypot(tau[:, 0], tau[:, 1])
+            over = speed > self.v_max * (1 + 1e-12)
+            if over.any():
+                self.clamped += int(over.sum())
+                tau[over] *= (self.v_max / speed[over])[:, None]
+        self.x = self.x + self.dt * np.einsum("nij,nj->ni", rotation(self.theta), tau)
+        self.theta = self.theta + self.dt * r
+
+    def advance(self) -> None:
+        self.c = self.transport.step(self.c, self.flow.velocity(), self.dt)
+        self.flow.advance(self.dt)
+        self.field_steps += 1
+
+    def remove(self, rid: int) -> None:
+        """A robot is lost: it leaves the world."""
+        j = self.ids.index(rid)
+        self.ids.pop(j)
+        self.x = np.delete(self.x, j, axis=0)
+        self.theta = np.delete(self.theta, j)
+
+    def field_due(self, k: int) -> bool:
+        every = max(1, round(self.sc.clock.field_every / self.dt))
+        return k % every == 0
+
+    def snapshot(self, k: int) -> FieldSnapshot:
+        g = self.grid
+        return FieldSnapshot(step=k, t=self.step_time(k), x0=g.x0, y0=g.y0, hx=g.hx, hy=g.hy, nx=g.nx, ny=g.ny,
+                             c=np.ascontiguousarray(self.c, dtype="<f4").tobytes())
