@@ -19,11 +19,9 @@ from pathlib import Path
 
 import zenoh
 
+from services.cli_common import BusError
+
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/(\[[0-9a-fA-F:]+\]|[A-Za-z0-9_.\-]+):(\d{1,5})(#.*)?$")
-
-
-class BusError(RuntimeError):
-    """A session that cannot be opened or a bad endpoint; the message is one line."""
 
 
 def check_endpoint(e: str) -> str:

@@ -1,0 +1,3 @@
+from recordings.cli import record_main
+
+raise SystemExit(record_main())

@@ -1,0 +1,3 @@
+from services.agent.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,3 @@
+from services.coordinator.cli import coordinator_main
+
+raise SystemExit(coordinator_main())

@@ -1,0 +1,38 @@
+"""`plume-coordinator`: the lock-step clock of a run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from services.cli_common import Parser, UsageError, guarded, positive_float, scenario_from_json
+
+
+def coordinator_main(argv: list[str] | None = None) -> int:
+    from services.bus import BusParams, add_bus_args  # noqa: PLC0415
+    from services.cli_common import add_scenario_args, scenario_from_args  # noqa: PLC0415
+    from services.coordinator import node  # noqa: PLC0415
+
+    p = Parser(prog="plume-coordinator", description="The lock-step clock: waits for the environment, the "
+                                                     "recorder and every robot, ticks each step, names the late.")
+    add_scenario_args(p)
+    p.add_argument("--scenario-json", type=Path, default=None, metavar="FILE",
+                   help="the whole scenario as JSON (what plume-up passes); instead of --scenario")
+    p.add_argument("--startup-timeout", type=positive_float, default=120.0, metavar="S",
+                   help="seconds to wait for all participants to join (default 120)")
+    p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
+    add_bus_args(p)
+    a = p.parse_args(argv)
+
+    def body() -> int:
+        if a.scenario_json is not None:
+            try:
+                sc = scenario_from_json(a.scenario_json.read_bytes())
+            except (OSError, ValueError) as e:
+                raise UsageError(f"--scenario-json {a.scenario_json}: {e}") from None
+        elif a.scenario:
+            sc = scenario_from_args(a)
+        else:
+            raise UsageError("give --scenario NAME|FILE (or --scenario-json FILE)")
+        return node.run(sc, BusParams.from_args(a), a.prefix, a.startup_timeout, recorder=not a.no_recorder)
+
+    return guarded(body)

@@ -1,0 +1,253 @@
+"""`plume-up --robots N`: the whole co-simulation on this machine, one OS process per participant.
+
+It opens the embedded Zenoh router (a session in router mode, listening on loopback), starts the recorder,
+the coordinator, the environment and N robot processes as separate programs connected to it, shows a
+progress bar from the clock's ticks, and prints a summary from the recording. Ctrl-C stops every child,
+finishes the recording and exits 130; whatever happens, no child is left running.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgspec
+
+from schemas import messages as m
+from schemas.keys import Keys
+from schemas.scenario import Scenario
+from services.cli_common import (
+    EXIT_INTERRUPTED,
+    Parser,
+    UsageError,
+    add_scenario_args,
+    guarded,
+    positive_int,
+    scenario_from_args,
+)
+
+CHILD_EXIT_WAIT_S = 20.0
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+
+
+@dataclass
+class Run:
+    """What plume-up saw of a run on its own (router) session."""
+
+    last_step: int = -1
+    stop: m.Stop | None = None
+    stats: dict[str, m.Stats] = field(default_factory=dict)
+    diagnostics: list[m.Diagnostic] = field(default_factory=list)
+
+
+def _spawn(name: str, module: str, args: list[str], log, env: dict) -> Child:
+    proc = subprocess.Popen([sys.executable, "-m", module, *args], stdin=subprocess.DEVNULL, stdout=log,
+                            stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    return Child(name, proc)
+
+
+def start_children(sc: Scenario, endpoint: str, prefix: str, out: Path, log, extra: list[str] | None = None,
+                   agents: bool = True) -> list[Child]:
+    """Recorder, coordinator, environment, robots; all but the coordinator ask the coordinator for the scenario."""
+    bus = ["--connect", endpoint, "--prefix", prefix]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "PLUME_PARENT_PID": str(os.getpid())}
+    sc_file = out.with_suffix(".scenario.json")
+    sc_file.write_bytes(msgspec.json.encode(sc))
+    kids = [
+        _spawn("recorder", "recordings", ["--out", str(out), *bus], log, env),
+        _spawn("coordinator", "services.coordinator", ["--scenario-json", str(sc_file), *bus, *(extra or [])],
+               log, env),
+        _spawn("env", "services.environment", bus, log, env),
+    ]
+    if agents:
+        kids += [_spawn(f"robot-{i}", "services.agent", ["--id", str(i), *bus], log, env)
+                 for i in range(1, sc.robots.count + 1)]
+    return kids
+
+
+def stop_children(kids: list[Child], grace: float = CHILD_EXIT_WAIT_S) -> None:
+    """Wait for children to leave on their own, then terminate, then kill: none is left behind."""
+    end = time.monotonic() + grace
+    for sig in (None, signal.SIGTERM, signal.SIGKILL):
+        for k in kids:
+            if k.proc.poll() is None and sig is not None:
+                try:
+                    os.killpg(k.proc.pid, sig)
+                except ProcessLookupError:
+                    pass
+        for k in kids:
+            try:
+                k.proc.wait(timeout=max(0.1, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        if all(k.proc.poll() is not None for k in kids):
+            return
+        end = time.monotonic() + 3.0
+
+
+def watch(node, keys: Keys, run: Run, kids: list[Child], sc: Scenario, progress: bool) -> None:
+    """Follow the run until the coordinator exits; update the progress bar from the ticks."""
+    from tqdm import tqdm  # noqa: PLC0415
+
+    steps = sc.clock.steps
+    coord = next(k for k in kids if k.name == "coordinator")
+    bar = tqdm(total=steps, unit="step", disable=not progress, dynamic_ncols=True, file=sys.stderr,
+               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}] {postfix}")
+    t_start = None
+    try:
+        while coord.proc.poll() is None or not node.inbox.empty():
+            try:
+                key, data = node.inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            kind = keys.kind_of(key)
+            try:
+                msg = m.decoder(kind).decode(data) if kind else None
+            except msgspec.MsgspecError:
+                continue
+            if isinstance(msg, m.Tick):
+                if t_start is None:
+                    t_start = time.monotonic()
+                    bar.set_description("running")
+                run.last_step = msg.step
+                bar.update(msg.step - bar.n)
+                wall = time.monotonic() - t_start
+                if wall > 0 and msg.step:
+                    sps = msg.step / wall
+                    bar.set_postfix_str(f"t={msg.t:.2f}s {sps:.0f} steps/s RTF {sps * sc.clock.dt:.2f}")
+            elif isinstance(msg, m.Stop):
+                run.stop = msg
+            elif isinstance(msg, m.Stats):
+                run.stats[msg.source] = msg
+            elif isinstance(msg, m.Diagnostic):
+                run.diagnostics.append(msg)
+                if msg.level == "error":
+                    bar.write(f"{msg.source}: {msg.event}: {msg.detail}", file=sys.stderr)
+    finally:
+        bar.close()
+
+
+def published_total(run: Run, keys: Keys) -> int:
+    """Messages the participants published, except their final Stats (which report the counts)."""
+    stats_prefix = keys.stats("")
+    return sum(n for st in run.stats.values() for k, n in st.published.items() if not k.startswith(stats_prefix))
+
+
+def summarise(out: Path, run: Run, keys: Keys, wall_s: float) -> dict:
+    from recordings.analyze import analyze  # noqa: PLC0415
+    from recordings.mcap_io import read_recording  # noqa: PLC0415
+
+    rec = read_recording(out)
+    counts = rec.topic_counts()
+    stats_prefix = keys.stats("")
+    recorded = sum(n for t, n in counts.items() if not t.startswith(stats_prefix) and not t.endswith("/rejected"))
+    report = analyze(rec)
+    return {"recording": str(out), "published": published_total(run, keys), "recorded": recorded,
+            "wall_s": wall_s, "analysis": report}
+
+
+def _fmt(e: dict | None, scale: float, unit: str) -> str:
+    if e is None:
+        return "n/a (one robot)"
+    return f"final {e['final']:.4g}, mean {e['mean']:.4g}, max {e['max']:.4g}  ({100 * e['final'] / scale:.2f} % {unit})"
+
+
+def print_summary(s: dict, sc: Scenario, run: Run) -> None:
+    a = s["analysis"]
+    c0 = sc.robots.control.c0
+    lines = [
+        f"recording        {s['recording']}",
+        f"robots           {a['robots']}   steps {a['steps']}   law {sc.robots.control.law}",
+        f"tracking error   {_fmt(a['tracking_error'], c0, 'of c0')}",
+    ]
+    fe = a.get("formation_error")
+    if fe is not None:
+        spacing = a.get("mean_spacing_final") or 1.0
+        lines.append(f"formation error  {_fmt(fe, spacing, 'of spacing')}")
+    else:
+        lines.append("formation error  none: one robot")
+    same = "equal" if s["published"] == s["recorded"] else "MISMATCH"
+    lines += [f"messages         published {s['published']}, recorded {s['recorded']} ({same})",
+              f"wall time        {s['wall_s']:.1f} s"]
+    print("\n".join(lines))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = Parser(prog="plume-up", description="Run the co-simulation on this machine: embedded Zenoh router, "
+                                            "coordinator, environment, one process per robot, recorder.")
+    p.add_argument("--robots", "-n", type=positive_int, required=True, metavar="N")
+    add_scenario_args(p, robots=False)
+    p.add_argument("--out", "-o", type=Path, default=None, metavar="PATH.mcap",
+                   help="recording (default recordings/<scenario>-<N>robots-<law>-up-<time>.mcap)")
+    p.add_argument("--listen", default=None, metavar="ENDPOINT",
+                   help="router endpoint (default tcp/127.0.0.1:<a free port>); another host's agents connect here")
+    p.add_argument("--prefix", default="plume", help="key-expression prefix (default plume)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    a = p.parse_args(argv)
+    a.robots_count = a.robots
+    return guarded(lambda: up(a))
+
+
+def up(a) -> int:
+    from services.bus import check_endpoint, free_port, open_router, port_free  # noqa: PLC0415
+    from services.coordinator.sim import default_out  # noqa: PLC0415
+
+    name = a.scenario or ("paper-single" if a.robots_count == 1 else "paper-multi")
+    a.robots = a.robots_count
+    sc = scenario_from_args(a, name)
+    if a.listen is None:
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+    else:
+        try:
+            endpoint = check_endpoint(a.listen)
+        except Exception as e:
+            raise UsageError(str(e)) from None
+        host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+        if host not in ("0.0.0.0", "[::]") and endpoint.startswith("tcp/") and not port_free(host.strip("[]"), int(port)):
+            raise UsageError(f"--listen {endpoint}: port {port} is in use")
+    out = a.out or default_out(sc, "up")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    keys = Keys(a.prefix)
+    run = Run()
+    t0 = time.monotonic()
+    log_path = out.with_suffix(".log")
+    interrupted = False
+    with open_router([endpoint]) as node, open(log_path, "ab") as log:
+        for k in (keys.tick, keys.stop, keys.stats("*"), keys.diagnostics):
+            node.subscribe(k)
+        kids = start_children(sc, endpoint, a.prefix, out, log)
+        try:
+            watch(node, keys, run, kids, sc, progress=not a.no_progress)
+        except KeyboardInterrupt:
+            interrupted = True
+            node.put(keys.stop, m.encode(m.Stop(step=max(run.last_step, 0), t=0.0, reason="interrupted", ok=False)))
+        finally:
+            stop_children(kids)
+        wall = time.monotonic() - t0
+    out.with_suffix(".scenario.json").unlink(missing_ok=True)
+    if interrupted:
+        print(f"interrupted: recording finished in {out}; logs in {log_path}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    ok = run.stop is not None and run.stop.ok
+    if not ok:
+        reason = run.stop.reason if run.stop else "the coordinator exited without stopping the run"
+        print(f"run failed: {reason}; recording in {out}, logs in {log_path}", file=sys.stderr)
+        return 3
+    s = summarise(out, run, keys, wall)
+    if a.json:
+        print(msgspec.json.encode(s).decode())
+    else:
+        print_summary(s, sc, run)
+    return 0 if s["published"] == s["recorded"] else 4

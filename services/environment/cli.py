@@ -1,0 +1,61 @@
+"""Command lines of the environment: `plume-field` (a field at time T, no bus) and `plume-env` (the field server)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from services.cli_common import Parser, UsageError, add_scenario_args, guarded, positive_float, scenario_from_args
+
+
+def field_main(argv: list[str] | None = None) -> int:
+    p = Parser(prog="plume-field", description="Write the concentration and flow of a scenario at time T to .npz: "
+                                               "x (nx,), y (ny,), c (ny, nx) with c[j, i] at (x[i], y[j]), u, v.")
+    add_scenario_args(p, required=True, robots=False)
+    p.add_argument("--time", "-t", type=positive_float, default=None, metavar="T",
+                   help="simulated time in seconds (may be left out for a steady flow such as cavity-re100)")
+    p.add_argument("--out", "-o", type=Path, required=True, metavar="F.npz")
+    a = p.parse_args(argv)
+
+    def body() -> int:
+        from services.environment.flow import make_flow  # noqa: PLC0415  (scenario errors first, then the solve)
+        from services.environment.grid import Grid  # noqa: PLC0415
+        from services.environment.transport import Transport  # noqa: PLC0415
+
+        sc = scenario_from_args(a)
+        if a.time is None and not (sc.flow.kind == "navier-stokes" and sc.flow.steady):
+            raise UsageError(f"--time is needed: {sc.name} has no steady state to write")
+        grid = Grid.from_domain(sc.domain)
+        flow = make_flow(sc)
+        transport = Transport(grid, sc.plume)
+        c = transport.initial()
+        n = 0 if a.time is None else round(a.time / sc.clock.dt)
+        for _ in range(n):
+            c = transport.step(c, flow.velocity(), sc.clock.dt)
+            flow.advance(sc.clock.dt)
+        u, v = flow.velocity().at_centers()
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(a.out, x=grid.xc, y=grid.yc, c=c, u=u, v=v, t=n * sc.clock.dt)
+        print(f"wrote {a.out}: t = {n * sc.clock.dt:g} s, grid {grid.nx} x {grid.ny}, "
+              f"c in [{c.min():.3g}, {c.max():.3g}], |v| max {np.hypot(u, v).max():.3g}")
+        return 0
+
+    return guarded(body)
+
+
+def env_main(argv: list[str] | None = None) -> int:
+    from services.bus import BusParams  # noqa: PLC0415
+    from services.environment import node  # noqa: PLC0415
+    from services.nodes_cli import add_node_args, resolve_scenario  # noqa: PLC0415
+
+    p = Parser(prog="plume-env", description="The field server: owns the flow, the plume and the robots' poses; "
+                                             "answers each tick with ground truth and sensors, applies commands.")
+    add_node_args(p)
+    a = p.parse_args(argv)
+
+    def body() -> int:
+        params = BusParams.from_args(a)
+        return node.run(resolve_scenario(a, params), params, a.prefix)
+
+    return guarded(body)

@@ -1,0 +1,43 @@
+"""What every bus node does besides its job: log one line, publish diagnostics, count and report.
+
+No zenoh here: a `Reporter` is handed a `services.bus.Node`.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter
+
+from schemas.keys import Keys
+from schemas.messages import Diagnostic, Stats, encode
+
+MAX_LINES_PER_KEY = 3  # a flood of garbage on one key is logged a few times, then only counted
+
+
+class Reporter:
+    def __init__(self, node, keys: Keys, source: str) -> None:
+        self.node, self.keys, self.source = node, keys, source
+        self.dropped: Counter = Counter()
+        self._t0 = time.monotonic()
+
+    def log(self, line: str) -> None:
+        print(f"[{self.source} {time.monotonic() - self._t0:7.2f}s] {line}", file=sys.stderr, flush=True)
+
+    def diag(self, step: int, t: float, level: str, event: str, detail: str = "") -> None:
+        self.log(f"{level}: {event}{': ' + detail if detail else ''} (step {step}, t = {t:.2f} s)")
+        self.node.put(self.keys.diagnostics, encode(Diagnostic(step=step, t=t, source=self.source, level=level,
+                                                               event=event, detail=detail)))
+
+    def reject(self, step: int, t: float, key: str, reason: str) -> None:
+        """A message that must not change the run: drop it, count it, say so (a few times per key)."""
+        self.dropped[key] += 1
+        if self.dropped[key] <= MAX_LINES_PER_KEY:
+            self.diag(step, t, "warning", "dropped message", f"{key}: {reason}")
+
+    def publish_stats(self) -> Stats:
+        c = self.node.counts
+        st = Stats(source=self.source, published=dict(c.published), received=dict(c.received),
+                   dropped=dict(self.dropped))
+        self.node.put(self.keys.stats(self.source), encode(st))
+        return st
