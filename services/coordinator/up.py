@@ -144,43 +144,29 @@ def published_total(run: Run, keys: Keys) -> int:
     return sum(n for st in run.stats.values() for k, n in st.published.items() if not k.startswith(stats_prefix))
 
 
-def summarise(out: Path, run: Run, keys: Keys, wall_s: float) -> dict:
-    from recordings.analyze import analyze  # noqa: PLC0415
+def summarise(out: Path, run: Run, keys: Keys, wall_s: float) -> tuple[dict, str]:
+    """(summary as data, the analysis table) from the recording alone, plus the counts plume-up saw."""
+    from recordings.analyze import analyze, table, to_dict  # noqa: PLC0415
     from recordings.mcap_io import read_recording  # noqa: PLC0415
 
     rec = read_recording(out)
-    counts = rec.topic_counts()
     stats_prefix = keys.stats("")
-    recorded = sum(n for t, n in counts.items() if not t.startswith(stats_prefix) and not t.endswith("/rejected"))
-    report = analyze(rec)
-    return {"recording": str(out), "published": published_total(run, keys), "recorded": recorded,
-            "wall_s": wall_s, "analysis": report}
+    recorded = sum(n for t, n in rec.topics.items() if not t.startswith(stats_prefix) and not t.endswith("/rejected"))
+    a = analyze(rec)
+    d = to_dict(a)
+    for e in ("tracking_error", "formation_error"):
+        if d[e] is not None:
+            d[e].pop("series", None)
+    d.pop("metadata", None)
+    return ({"recording": str(out), "published": published_total(run, keys), "recorded": recorded,
+             "wall_s": round(wall_s, 2), "analysis": d}, table(a))
 
 
-def _fmt(e: dict | None, scale: float, unit: str) -> str:
-    if e is None:
-        return "n/a (one robot)"
-    return f"final {e['final']:.4g}, mean {e['mean']:.4g}, max {e['max']:.4g}  ({100 * e['final'] / scale:.2f} % {unit})"
-
-
-def print_summary(s: dict, sc: Scenario, run: Run) -> None:
-    a = s["analysis"]
-    c0 = sc.robots.control.c0
-    lines = [
-        f"recording        {s['recording']}",
-        f"robots           {a['robots']}   steps {a['steps']}   law {sc.robots.control.law}",
-        f"tracking error   {_fmt(a['tracking_error'], c0, 'of c0')}",
-    ]
-    fe = a.get("formation_error")
-    if fe is not None:
-        spacing = a.get("mean_spacing_final") or 1.0
-        lines.append(f"formation error  {_fmt(fe, spacing, 'of spacing')}")
-    else:
-        lines.append("formation error  none: one robot")
+def print_summary(s: dict, text: str) -> None:
     same = "equal" if s["published"] == s["recorded"] else "MISMATCH"
-    lines += [f"messages         published {s['published']}, recorded {s['recorded']} ({same})",
-              f"wall time        {s['wall_s']:.1f} s"]
-    print("\n".join(lines))
+    print(text)
+    print(f"messages    published {s['published']}, recorded {s['recorded']} ({same})")
+    print(f"wall time   {s['wall_s']:.1f} s")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -245,9 +231,9 @@ def up(a) -> int:
         reason = run.stop.reason if run.stop else "the coordinator exited without stopping the run"
         print(f"run failed: {reason}; recording in {out}, logs in {log_path}", file=sys.stderr)
         return 3
-    s = summarise(out, run, keys, wall)
+    s, text = summarise(out, run, keys, wall)
     if a.json:
         print(msgspec.json.encode(s).decode())
     else:
-        print_summary(s, sc, run)
+        print_summary(s, text)
     return 0 if s["published"] == s["recorded"] else 4

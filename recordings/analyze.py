@@ -1,0 +1,344 @@
+"""Analysis of a recording: the paper's two indices over a run, and their comparison across runs.
+
+"After the robots reached the front" means from the first time the tracking error fell below 5 % of c0;
+mean and max are taken over that window (the whole run if it never did). `python -m recordings.analyze
+--bench [PATH]` measures the reader (messages/second) and the analysis time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from recordings import metrics
+from recordings.mcap_io import Recording, RecordingError, RecordingWriter, read_recording, time_ns
+from schemas.keys import Keys
+from schemas.messages import Command, Diagnostic, FieldSnapshot, Truth, encode
+
+
+@dataclass
+class Analysis:
+    """What one recording says about a run; arrays are per recorded Truth step, in step order."""
+
+    rec: Recording
+    truths: list[Truth]
+    truth_bytes: list[bytes]
+    ids: list[int]            # every robot seen, in order of first appearance (chain order of the first step)
+    step: np.ndarray          # (s,)
+    t: np.ndarray             # (s,)
+    x: np.ndarray             # (s, len(ids), 2), NaN where a robot is absent
+    c0: np.ndarray            # (s,)
+    tracking: np.ndarray      # (s,)
+    formation: np.ndarray | None  # (s,), NaN at steps with fewer than 3 robots; None if never 3
+    spacing: np.ndarray | None
+    diagnostics: list[Diagnostic]
+    meta: dict[str, dict[str, str]]
+    t_front: float | None = None
+    track: metrics.Summary | None = None
+    form: metrics.Summary | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def robots(self) -> int:
+        return len(self.truths[0].ids)
+
+    @property
+    def run_info(self) -> dict[str, str]:
+        """The run's metadata ("run" record, else any record), read tolerantly."""
+        info: dict[str, str] = {}
+        for data in self.meta.values():
+            info.update({k: v for k, v in data.items() if k not in info})
+        info.update(self.meta.get("run", {}))
+        return info
+
+    def info(self, *keys: str) -> str | None:
+        ri = self.run_info
+        return next((ri[k] for k in keys if k in ri), None)
+
+    @property
+    def steps_expected(self) -> int | None:
+        """From the metadata: "steps", else (t_end - t_deploy) / dt as in `schemas.scenario.Clock.steps`."""
+        try:
+            if (steps := self.info("steps")) is not None:
+                return int(steps)
+            t_end, t_deploy, dt = (float(self.info(k) or "nan") for k in ("t_end", "t_deploy", "dt"))
+            return round((t_end - t_deploy) / dt)
+        except (ValueError, ZeroDivisionError, OverflowError):  # absent or not numbers: unknown
+            return None
+
+    @property
+    def steps_lost(self) -> int | None:
+        expected = self.steps_expected
+        return None if expected is None else max(0, expected - len(self.truths))
+
+
+def _segments(truths: list[Truth]) -> list[list[Truth]]:
+    """Runs of consecutive steps with the same robots (a robot lost mid-run starts a new one)."""
+    segs: list[list[Truth]] = []
+    for tr in truths:
+        if segs and segs[-1][-1].ids == tr.ids:
+            segs[-1].append(tr)
+        else:
+            segs.append([tr])
+    return segs
+
+
+def analyze(rec: Recording) -> Analysis:
+    """Compute the indices of every Truth step of `rec`; RecordingError if it has none."""
+    pairs = rec.truth_raw()
+    if not pairs:
+        if rec.truncated:
+            raise RecordingError(f"{rec.path}: recording truncated before any complete /truth message "
+                                 f"({rec.problem})")
+        if not rec.messages:
+            raise RecordingError(f"{rec.path}: empty recording (no messages)")
+        topics = list(rec.topics)
+        more = f", ... ({len(topics)} topics)" if len(topics) > 4 else ""
+        raise RecordingError(f"{rec.path}: no /truth channel (topics: {', '.join(topics[:4])}{more})")
+    truths = [p[0] for p in pairs]
+    ids: list[int] = list(dict.fromkeys(i for tr in truths for i in tr.ids))
+    col = {i: k for k, i in enumerate(ids)}
+    s = len(truths)
+    x = np.full((s, len(ids), 2), np.nan)
+    track, form, spac = np.empty(s), np.full(s, np.nan), np.full(s, np.nan)
+    k = 0
+    for seg in _segments(truths):
+        X = np.array([tr.x for tr in seg], dtype=float).reshape(len(seg), len(seg[0].ids), 2)
+        C = np.array([tr.c for tr in seg], dtype=float).reshape(len(seg), len(seg[0].ids))
+        sl = slice(k, k + len(seg))
+        x[sl, [col[i] for i in seg[0].ids]] = X
+        track[sl] = metrics.tracking_error(C, np.array([tr.c0 for tr in seg]))
+        if (f := metrics.formation_error(X)) is not None:
+            form[sl] = f
+        if (m := metrics.mean_spacing(X)) is not None:
+            spac[sl] = m
+        k += len(seg)
+    a = Analysis(rec, truths, [p[1] for p in pairs], ids, np.array([tr.step for tr in truths]),
+                 np.array([tr.t for tr in truths]), x, np.array([tr.c0 for tr in truths]), track,
+                 None if np.isnan(form).all() else form, None if np.isnan(spac).all() else spac,
+                 rec.diagnostics(), rec.metadata())
+    rel = metrics.relative(track, a.c0)
+    a.t_front = metrics.first_below(a.t, rel)
+    t_from = a.t_front if a.t_front is not None else float(a.t[0])
+    a.track = metrics.summarise(a.t, track, rel, t_from)
+    if a.formation is not None:
+        a.form = metrics.summarise(a.t, a.formation, metrics.relative(a.formation, a.spacing), t_from)
+    gaps = int(a.step[-1] - a.step[0] + 1) - len(np.unique(a.step))
+    if gaps:
+        a.notes.append(f"{gaps} steps missing between step {a.step[0]} and step {a.step[-1]}")
+    if len(ids) != a.robots or truths[-1].ids != truths[0].ids:
+        a.notes.append(f"robots changed during the run: {a.robots} at the start, {len(truths[-1].ids)} at the end")
+    return a
+
+
+def truncation_line(a: Analysis) -> str | None:
+    """The one-line warning for a recording cut short, or None."""
+    rec = a.rec
+    if not rec.truncated:
+        return None
+    lost = a.steps_lost
+    lost_s = "an unknown number lost" if lost is None else f"of {a.steps_expected} expected, {lost} lost"
+    return (f"recording truncated: {len(a.truths)} steps read ({lost_s}); {rec.problem}; "
+            f"the last {rec.unread_bytes} bytes (an incomplete record) not read")
+
+
+def _num(v: float | None) -> float | None:
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+def _index_json(t: np.ndarray, e: np.ndarray, s: metrics.Summary) -> dict:
+    return {"final": _num(s.final), "mean": _num(s.mean), "max": _num(s.max), "settled_at": s.settled_at,
+            "series": [[float(ti), _num(ei)] for ti, ei in zip(t.tolist(), e.tolist(), strict=True)]}
+
+
+def to_dict(a: Analysis) -> dict:
+    """The analysis as plain data (what --json prints)."""
+    assert a.track is not None
+    return {
+        "path": str(a.rec.path), "robots": a.robots, "ids": a.ids, "steps": len(a.truths),
+        "t_start": float(a.t[0]), "t_end": float(a.t[-1]), "duration": float(a.t[-1] - a.t[0]),
+        "scenario": a.info("scenario", "name"), "law": a.info("law"), "c0": float(a.c0[-1]),
+        "recording": {"truncated": a.rec.truncated, "problem": a.rec.problem or None,
+                      "unread_bytes": a.rec.unread_bytes, "steps_expected": a.steps_expected,
+                      "steps_lost": a.steps_lost},
+        "front_reached_at": a.t_front,
+        "window": "from the first time the tracking error fell below 5 % of c0"
+                  if a.t_front is not None else "whole run (the tracking error never fell below 5 % of c0)",
+        "tracking_error": _index_json(a.t, a.tracking, a.track),
+        "formation_error": None if a.form is None or a.formation is None
+        else _index_json(a.t, a.formation, a.form),
+        "diagnostics": [{"step": d.step, "t": d.t, "source": d.source, "level": d.level, "event": d.event,
+                         "detail": d.detail} for d in a.diagnostics],
+        "notes": a.notes, "metadata": a.meta,
+    }
+
+
+def _fmt(v: float | None, unit: str = "") -> str:
+    if v is None or not math.isfinite(v):
+        return "-"
+    return f"{v:.4g}{unit}"
+
+
+def _index_rows(a: Analysis) -> list[tuple[str, str, str, str, str]]:
+    assert a.track is not None
+    rows = [("tracking error (c)", _fmt(a.track.final), _fmt(a.track.mean), _fmt(a.track.max),
+             _fmt(a.track.settled_at, " s") if a.track.settled_at is not None else "never")]
+    if a.form is None:
+        why = "one robot" if a.robots == 1 else f"{a.robots} robots (it needs at least 3)"
+        rows.append((f"no formation error: {why}", "", "", "", ""))
+    else:
+        rows.append(("formation error (m)", _fmt(a.form.final), _fmt(a.form.mean), _fmt(a.form.max),
+                     _fmt(a.form.settled_at, " s") if a.form.settled_at is not None else "never"))
+    return rows
+
+
+def table(a: Analysis) -> str:
+    """The short human-readable summary plume-analyze prints."""
+    trunc = truncation_line(a)
+    lines = [f"recording   {a.rec.path} ({'truncated' if trunc else 'complete'})",
+             f"scenario    {a.info('scenario', 'name') or '?'}   law {a.info('law') or '?'}"
+             + (f"   seed {a.info('seed')}" if a.info("seed") else ""),
+             f"robots      {a.robots}",
+             f"steps       {len(a.truths)} (step {a.step[0]}..{a.step[-1]}), t = {a.t[0]:.2f} .. {a.t[-1]:.2f} s,"
+             f" duration {a.t[-1] - a.t[0]:.2f} s",
+             f"c0          {a.c0[-1]:.4g}",
+             "front       " + (f"reached at t = {a.t_front:.2f} s (tracking error first below 5 % of c0);"
+                               " mean and max from then on" if a.t_front is not None
+                               else "never reached (tracking error never below 5 % of c0); mean and max"
+                               " over the whole run"),
+             "",
+             f"{'index':<22}{'final':>12}{'mean':>12}{'max':>12}   below 5 % from"]
+    lines += [f"{n:<22}{f:>12}{m:>12}{x:>12}   {s}" if f else n for n, f, m, x, s in _index_rows(a)]
+    if a.diagnostics:
+        lines += ["", f"diagnostics ({len(a.diagnostics)})"]
+        lines += [f"  t = {d.t:7.2f} s  {d.source:<14} {d.level:<8} {d.event}" for d in a.diagnostics]
+    lines += [f"note: {n}" for n in a.notes]
+    if trunc:
+        lines.append(trunc)
+    return "\n".join(lines)
+
+
+def write_csv(a: Analysis, path: str | Path) -> None:
+    """Per-step series: step, t, tracking_error, formation_error, mean_spacing (empty where undefined)."""
+    def col(v: np.ndarray | None) -> list[str]:
+        return [""] * len(a.t) if v is None else ["" if not math.isfinite(e) else repr(e) for e in v.tolist()]
+    rows = zip(a.step.tolist(), a.t.tolist(), col(a.tracking), col(a.formation), col(a.spacing), strict=True)
+    with open(path, "w", encoding="utf-8", newline="") as f:
+        f.write("step,t,tracking_error,formation_error,mean_spacing\n")
+        f.writelines(f"{s},{t!r},{tr},{fo},{sp}\n" for s, t, tr, fo, sp in rows)
+
+
+def compare(a: Analysis, b: Analysis) -> dict:
+    """Trajectory difference and byte identity of /truth, when both runs have the same robots and steps."""
+    same = a.ids == b.ids and a.step.shape == b.step.shape and bool(np.all(a.step == b.step))
+    out: dict = {"other": str(b.rec.path), "same_ids_and_steps": same,
+                 "max_trajectory_difference": None, "truth_identical": None}
+    if same:
+        d = np.linalg.norm(a.x - b.x, axis=-1)
+        out["max_trajectory_difference"] = _num(float(np.nanmax(d))) if np.isfinite(d).any() else None
+        out["truth_identical"] = a.truth_bytes == b.truth_bytes
+    return out
+
+
+def compare_table(a: Analysis, b: Analysis, cmp: dict) -> str:
+    rows = [("recording", str(a.rec.path), str(b.rec.path)), ("robots", str(a.robots), str(b.robots)),
+            ("steps", str(len(a.truths)), str(len(b.truths))),
+            ("law", a.info("law") or "?", b.info("law") or "?")]
+    for (n, *va), (_, *vb) in zip(_index_rows(a), _index_rows(b), strict=True):
+        labels = ("final", "mean", "max", "below 5 % from")
+        rows += [(f"{n} {lab}", x, y) for lab, x, y in zip(labels, va, vb, strict=True)] if va[0] else [(n, "", "")]
+    w = max(len(r[0]) for r in rows) + 2
+    lines = [f"{r[0]:<{w}}{r[1]:<24}{r[2]}" for r in rows]
+    if cmp["same_ids_and_steps"]:
+        lines.append(f"max |x_a - x_b| over all steps and robots: {_fmt(cmp['max_trajectory_difference'], ' m')}")
+        lines.append("/truth messages byte-identical: " + ("yes" if cmp["truth_identical"] else "no"))
+    else:
+        lines.append("trajectories not compared: the robot ids or the steps differ")
+    return "\n".join(lines)
+
+
+def sources(a: Analysis) -> list[tuple[float, float]]:
+    """Plume sources from the metadata: a "sources" entry (JSON), or a scenario as JSON (plume.sources)."""
+    for data in a.meta.values():
+        for key, value in data.items():
+            try:
+                obj = json.loads(value)
+            except (ValueError, TypeError):
+                continue
+            if isinstance(obj, dict):
+                obj = obj.get("plume", {}).get("sources") if isinstance(obj.get("plume"), dict) else None
+            elif key != "sources":
+                continue
+            if isinstance(obj, list) and all(isinstance(p, list) and len(p) == 2 for p in obj):
+                return [(float(p[0]), float(p[1])) for p in obj]
+    return []
+
+
+def write_synthetic(path: str | Path, *, robots: int = 30, steps: int = 1000, dt: float = 0.01,
+                    field_every: int = 25, grid: tuple[int, int] = (200, 100)) -> None:
+    """A recording shaped like a plume-sim run (Truth, one Command per robot per step, field snapshots).
+
+    The field is a spreading Gaussian puff at (10, 5); the robots start off the c0 front and converge to it.
+    """
+    keys, amp, c0, (nx, ny) = Keys(), 3.0, 0.1, grid
+    gx, gy = np.meshgrid((np.arange(nx) + 0.5) * 20 / nx - 10, (np.arange(ny) + 0.5) * 10 / ny - 5)
+    ang0 = np.linspace(0, 1.5 * np.pi, robots)
+    jitter = np.random.default_rng(0).normal(0, 0.05, robots)
+    with RecordingWriter(path) as w:
+        w.add_metadata("run", {"scenario": "synthetic", "law": "default", "robots": str(robots),
+                               "steps": str(steps), "sources": "[[10.0, 5.0]]"})
+        for k in range(steps):
+            t = 2.0 + k * dt
+            sig = 1.0 + 0.1 * t
+            ns = time_ns(t)
+            if k % field_every == 0:
+                c = (amp * np.exp(-(gx**2 + gy**2) / (2 * sig**2))).astype("<f4")
+                w.add(keys.field, FieldSnapshot, encode(FieldSnapshot(k, t, 0.0, 0.0, 20 / nx, 10 / ny, nx, ny,
+                                                                      c.tobytes())), ns)
+            ang = ang0 + 0.2 * t + jitter * math.exp(-(t - 2))
+            rad = sig * math.sqrt(2 * math.log(amp / c0)) * (1 + 0.3 * math.exp(-3 * (t - 2)) * np.cos(ang0))
+            x = np.stack([10 + rad * np.cos(ang), 5 + rad * np.sin(ang)], axis=-1)
+            cr = amp * np.exp(-(rad**2) / (2 * sig**2))
+            w.add(keys.truth, Truth, encode(Truth(k, t, list(range(robots)), [tuple(p) for p in x.tolist()],
+                                                  ang.tolist(), cr.tolist(), c0)), ns)
+            for i, p in enumerate(x.tolist()):
+                w.add(keys.cmd(i), Command, encode(Command(k, t, i, (1.0, 0.0), 0.2, (0.1, 0.2), False,
+                                                           "track", tuple(p), 3.0)), ns)
+
+
+def bench(path: str | Path | None = None, repeat: int = 3) -> dict[str, float]:
+    """Reader throughput (messages/second) and analysis time (read + analyse, no plot) of one file.
+
+    Without `path`, a synthetic 30-robot 1000-step recording is written to a temporary directory.
+    """
+    with tempfile.TemporaryDirectory() as tmp:
+        p = Path(path) if path is not None else Path(tmp) / "synthetic.mcap"
+        if path is None:
+            write_synthetic(p)
+        read_s, total_s = math.inf, math.inf
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            rec = read_recording(p)
+            t1 = time.perf_counter()
+            to_dict(analyze(rec))
+            t2 = time.perf_counter()
+            read_s, total_s = min(read_s, t1 - t0), min(total_s, t2 - t0)
+        return {"messages": len(rec.messages), "bytes": p.stat().st_size, "read_s": read_s,
+                "messages_per_s": len(rec.messages) / read_s, "analyze_s": total_s}
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m recordings.analyze")
+    ap.add_argument("--bench", action="store_true", required=True, help="measure the reader and the analysis")
+    ap.add_argument("path", nargs="?", help="recording to measure (default: a synthetic 30-robot 1000-step one)")
+    r = bench(ap.parse_args().path)
+    print(f"{r['messages']} messages, {r['bytes'] / 1e6:.1f} MB: read in {r['read_s'] * 1e3:.0f} ms "
+          f"({r['messages_per_s']:,.0f} messages/s); read + analysis {r['analyze_s'] * 1e3:.0f} ms")

@@ -1,0 +1,110 @@
+"""`plume-bench`: benchmarks (not tests), each measuring its baseline in the same run.
+
+  plume-bench field                      one field step, ours vs py-pde on the same grid, as a ratio
+  plume-bench bus --robots 10,30,100     full co-simulation steps/s vs a bare barrier at each N
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from services.cli_common import Parser, UsageError, guarded, positive_int
+
+
+def _robot_list(s: str) -> list[int]:
+    try:
+        out = [int(x) for x in s.split(",") if x]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r} is not a comma-separated list of robot counts") from None
+    if not out or min(out) < 1:
+        raise argparse.ArgumentTypeError("robot counts must be at least 1")
+    return out
+
+
+def full_run_rate(n: int, steps: int, scenario: str, workdir: Path) -> tuple[float, float]:
+    """(steps per second, wall seconds) of the full co-simulation (recorder included) over `steps` steps."""
+    from schemas import messages as m  # noqa: PLC0415
+    from schemas.keys import Keys  # noqa: PLC0415
+    from schemas.scenario import load, with_overrides  # noqa: PLC0415
+    from services.bus import free_port, open_router  # noqa: PLC0415
+    from services.coordinator.up import start_children, stop_children  # noqa: PLC0415
+
+    base = load(scenario)
+    sc = with_overrides(base, robots=n, t_end=base.clock.t_deploy + steps * base.clock.dt)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys(f"bench{n}")
+    out = workdir / f"bench-{n}.mcap"
+    t0 = time.monotonic()
+    with open_router([endpoint]) as node, open(workdir / f"bench-{n}.log", "ab") as log:
+        node.subscribe(keys.tick)
+        node.subscribe(keys.stop)
+        kids = start_children(sc, endpoint, keys.prefix, out, log)
+        marks: dict[int, float] = {}
+        try:
+            while True:
+                key, data = node.inbox.get(timeout=300)
+                if key == keys.stop:
+                    if not m.decoder(m.Stop).decode(data).ok:
+                        raise RuntimeError(f"bench run with {n} robots failed; see {workdir}/bench-{n}.log")
+                    break
+                marks[m.decoder(m.Tick).decode(data).step] = time.perf_counter()
+        except queue.Empty:
+            raise RuntimeError(f"bench run with {n} robots stalled") from None
+        finally:
+            stop_children(kids)
+    first = min(10, steps // 4)
+    rate = (steps - first) / (marks[steps] - marks[first])
+    return rate, time.monotonic() - t0
+
+
+def bare_barrier_rate(n: int, ticks: int) -> float:
+    from schemas.keys import Keys  # noqa: PLC0415
+    from services.bus import free_port, open_router  # noqa: PLC0415
+    from services.coordinator.barrier import measure  # noqa: PLC0415
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_router([endpoint]) as node:
+        return measure(node, Keys(f"barrier{n}"), endpoint, n, ticks)
+
+
+def bus(a: argparse.Namespace) -> int:
+    from schemas.scenario import load  # noqa: PLC0415
+
+    dt = load(a.scenario).clock.dt
+    print(f"plume-bench bus: scenario {a.scenario}, {a.steps} steps per run, dt = {dt:g} s")
+    print(f"{'robots':>6} {'steps/s':>9} {'RTF':>6} {'barrier ticks/s':>16} {'step/barrier':>13} {'wall s':>7}")
+    with tempfile.TemporaryDirectory(prefix="plume-bench-") as tmp:
+        for n in a.robots:
+            barrier = bare_barrier_rate(n, a.steps)
+            rate, wall = full_run_rate(n, a.steps, a.scenario, Path(tmp))
+            print(f"{n:>6} {rate:>9.1f} {rate * dt:>6.2f} {barrier:>16.1f} {barrier / rate:>13.2f} {wall:>7.1f}",
+                  flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = Parser(prog="plume-bench", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="what", required=True)
+    sub.add_parser("field", help="one field step: ours vs py-pde", add_help=False)
+    b = sub.add_parser("bus", help="co-simulation step rate vs a bare barrier")
+    b.add_argument("--robots", type=_robot_list, default=[10, 30, 100], help="comma-separated N (default 10,30,100)")
+    b.add_argument("--steps", type=positive_int, default=200, help="steps per run (default 200)")
+    b.add_argument("--scenario", default="paper-multi")
+    args = sys.argv[1:] if argv is None else argv
+    if args[:1] == ["field"]:
+        from services.environment.bench_field import main as field  # noqa: PLC0415
+
+        return field(args[1:])
+    a = p.parse_args(args)
+
+    def body() -> int:
+        if a.what != "bus":
+            raise UsageError(f"unknown benchmark {a.what}")
+        return bus(a)
+
+    return guarded(body)

@@ -1,0 +1,38 @@
+"""Shared fixtures: a seeded rng, a warm flow cache per test session, and finding a run's processes."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(20261215)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _flow_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """One flow cache for the whole session (CI starts cold; a user's ~/.cache is never touched)."""
+    if "PLUME_CACHE_DIR" not in os.environ:
+        os.environ["PLUME_CACHE_DIR"] = str(tmp_path_factory.mktemp("plume-cache"))
+
+
+def processes_started_by(parent_pid: int) -> list[int]:
+    """Pids of live processes that plume-up `parent_pid` started (they carry PLUME_PARENT_PID in their env)."""
+    mark = f"PLUME_PARENT_PID={parent_pid}".encode()
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            env = (d / "environ").read_bytes()
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        if mark in env.split(b"\0") and ") Z " not in stat:
+            out.append(int(d.name))
+    return out

@@ -1,0 +1,73 @@
+"""Scenario files: every built-in loads; a bad file or value is refused with one line naming the field."""
+
+import subprocess
+import sys
+
+import pytest
+
+from schemas import scenario as scn
+
+
+@pytest.mark.parametrize("name", scn.BUILTIN)
+def test_builtin_scenarios_load(name):
+    sc = scn.load(name)
+    assert sc.name == name
+    assert sc.clock.steps > 0
+
+
+def test_paper_scenarios_follow_the_paper():
+    single, multi = scn.load("paper-single"), scn.load("paper-multi")
+    assert single.plume.sources == multi.plume.sources == ((13.0, 3.0), (7.0, 7.0))
+    assert single.plume.source_c == 3.0 and single.plume.k == 0.5
+    c1, cn = single.robots.control, multi.robots.control
+    assert (c1.c0, c1.k4, c1.k3, c1.k6, single.clock.t_deploy) == (0.3, 6.0, 5.0, 5.0, 2.0)
+    assert (cn.c0, cn.k4, cn.k5, cn.k3, cn.k6, cn.k7, cn.l_dis, cn.t_switch) == (0.1, 3.0, 5.0, 5.0, 5.0, 20.0, 2.0, 6.0)
+    assert multi.robots.count == 30 and multi.clock.t_end == 12.0
+
+
+BAD = [
+    ('name = "x"\n[plume]\nk = -0.5\n', "plume.k"),
+    ('name = "x"\n[plume]\nkk = 1\n', "kk"),
+    ('name = "x"\n[plume]\nsources = [[30.0, 3.0]]\n', "plume.sources[0]"),
+    ('name = "x"\n[clock]\ndt = 0\n', "clock.dt"),
+    ('name = "x"\n[robots]\ncount = -1\n', "robots.count"),
+    ('name = "x"\n[robots.control]\nlaw = "fast"\n', "robots.control.law"),
+    ('name = "x"\n[clock]\nt_deploy = 5.0\nt_end = 2.0\n', "clock.t_end"),
+    ('name = "x"\n[plume\n', "not valid TOML"),
+    ('[plume]\nk = 1.0\n', "name"),
+]
+
+
+@pytest.mark.parametrize(("text", "field"), BAD)
+def test_bad_scenario_names_the_field(tmp_path, text, field):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(scn.ScenarioError) as e:
+        scn.load(f)
+    msg = str(e.value)
+    assert field in msg and "\n" not in msg
+
+
+def test_missing_file_is_refused():
+    with pytest.raises(scn.ScenarioError, match="no such built-in"):
+        scn.load("no-such-scenario")
+
+
+def test_overrides_are_validated():
+    sc = scn.with_overrides(scn.load("paper-multi"), robots=5, law="paper", seed=3, t_end=4.0)
+    assert (sc.robots.count, sc.robots.control.law, sc.seed, sc.clock.t_end) == (5, "paper", 3, 4.0)
+    with pytest.raises(scn.ScenarioError, match="clock.t_end"):
+        scn.with_overrides(scn.load("paper-multi"), t_end=1.0)
+
+
+@pytest.mark.parametrize("cmd", ["plume-sim", "plume-field"])
+def test_command_line_refuses_a_bad_file_with_exit_2(tmp_path, cmd):
+    f = tmp_path / "bad.toml"
+    f.write_text(BAD[0][0])
+    args = [sys.executable, "-c", f"from {'services.coordinator.sim' if cmd == 'plume-sim' else 'services.environment.cli'}"
+            f" import {'main' if cmd == 'plume-sim' else 'field_main'} as m; raise SystemExit(m())", "--scenario", str(f)]
+    if cmd == "plume-field":
+        args += ["--time", "1", "--out", str(tmp_path / "f.npz")]
+    r = subprocess.run(args, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and "plume.k" in r.stderr and "Traceback" not in r.stderr
