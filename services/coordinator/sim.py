@@ -74,8 +74,8 @@ def run(sc: Scenario, out: Path, command: list[str] | None = None, progress: boo
                 break
             nxt: dict[int, dict[int, m.NeighbourMsg]] = {i: {} for i in world.ids}
             cmds = []
-            for s in sensors:
-                s = put(keys.sensors(s.id), m.Sensors, s)
+            for reading in sensors:
+                s = put(keys.sensors(reading.id), m.Sensors, reading)
                 agent = agents[s.id]
                 cmd, outs = agent.step(s, {j: inbox[s.id][j] for j in agent.expects(k)})
                 cmds.append(put(keys.cmd(s.id), m.Command, cmd))

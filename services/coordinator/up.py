@@ -8,6 +8,7 @@ finishes the recording and exits 130; whatever happens, no child is left running
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import signal
@@ -82,15 +83,11 @@ def stop_children(kids: list[Child], grace: float = CHILD_EXIT_WAIT_S) -> None:
     for sig in (None, signal.SIGTERM, signal.SIGKILL):
         for k in kids:
             if k.proc.poll() is None and sig is not None:
-                try:
+                with contextlib.suppress(ProcessLookupError):
                     os.killpg(k.proc.pid, sig)
-                except ProcessLookupError:
-                    pass
         for k in kids:
-            try:
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 k.proc.wait(timeout=max(0.1, end - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
         if all(k.proc.poll() is not None for k in kids):
             return
         end = time.monotonic() + 3.0
@@ -201,7 +198,8 @@ def up(a) -> int:
         except Exception as e:
             raise UsageError(str(e)) from None
         host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
-        if host not in ("0.0.0.0", "[::]") and endpoint.startswith("tcp/") and not port_free(host.strip("[]"), int(port)):
+        busy = endpoint.startswith("tcp/") and not port_free(host.strip("[]"), int(port))
+        if busy:
             raise UsageError(f"--listen {endpoint}: port {port} is in use")
     out = a.out or default_out(sc, "up")
     out.parent.mkdir(parents=True, exist_ok=True)
