@@ -1,0 +1,217 @@
+"""Observer, tracking control and formation laws of Sections III-IV, as pure functions.
+
+Every vector is a world-frame array of shape (2,); every function is `f(inputs, params) -> outputs`
+and knows nothing of messages, processes or the bus (`services.agent.model` wires them together).
+
+Names follow the paper: `x_r` robot position, `x_hat` observer estimate of the reference point, `c0` front
+threshold, `grad_c`, `laplacian_c`, `v` (flow) measured at the robot (Assumption 1), `k` diffusion
+coefficient, `v_d` / `k4` tangential speed, `k3` observer gain, `k6` tracking gain, `k5`, `k7` formation gains.
+
+Sign of the advection term. Differentiating c(x(t), t) = c0 (5)-(6) and using (1) gives
+``x_dot^T grad_c = v^T grad_c - k laplacian_c``; the paper prints (7) with ``-v^T grad_c`` and carries that
+sign into (9), (12) and (14)-(19). Only the derived sign makes a front carried by the flow stay still in
+the observer (a pure advection c(x - v t) has x_dot = v); it is the one used here by default, and the printed
+one is kept by name (`advection="printed"`) so that a test can show the difference.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+
+A = np.array([[0.0, -1.0], [1.0, 0.0]])
+"""Rotation by +90 degrees: A grad_c is tangent to the level curve of c (8)."""
+A.setflags(write=False)
+
+TINY_U = 1e-9
+"""Below this speed (m/s) the heading law holds the heading: atan2 of a null vector means nothing."""
+
+Law = Literal["default", "paper"]
+Advection = Literal["derived", "printed"]
+
+
+def tangent(grad_c: np.ndarray) -> np.ndarray:
+    """Unit tangent t = A grad_c / |A grad_c| of the level curve through x_r (|A grad_c| = |grad_c|)."""
+    return (A @ grad_c) / math.hypot(grad_c[0], grad_c[1])
+
+
+def front_velocity(grad_c: np.ndarray, laplacian_c: float, v: np.ndarray, v_d: float, k: float,
+                   advection: Advection = "derived") -> np.ndarray:
+    """Velocity of the reference point on the front, state equation (9) evaluated at x_r as in (15).
+
+    ``x_dot = (v^T grad_c - k laplacian_c) grad_c / |grad_c|^2 + v_d A grad_c / |grad_c|``
+
+    The normal part keeps c(x, t) = c0 along the motion, (7); the tangential part patrols at v_d, (8).
+    `advection="printed"` uses ``-(v^T grad_c + k laplacian_c)`` as (9) is printed (see the module note).
+    Requires |grad_c| > 0 (callers check `mode` first).
+
+    Returns
+    -------
+    x_dot : ndarray, shape (2,)
+    """
+    g2 = float(grad_c @ grad_c)
+    v_n = float(v @ grad_c)
+    if advection == "printed":
+        v_n = -v_n
+    return ((v_n - k * laplacian_c) / g2) * grad_c + (v_d / math.sqrt(g2)) * (A @ grad_c)
+
+
+def innovation(x_r: np.ndarray, c_r: float, grad_c: np.ndarray, x_hat: np.ndarray, c0: float) -> float:
+    """Output error of the observer: measurement (11) at x_hat minus its true value c0.
+
+    ``y(x_hat) - c0 = grad_c^T (x_hat - x_r) + c_r - c0``
+    """
+    return float(grad_c @ (x_hat - x_r)) + c_r - c0
+
+
+def k3_limit(grad_c: np.ndarray, dt: float) -> float:
+    """Largest observer gain the explicit Euler step of (15) can take without overshooting.
+
+    In the linear region (10) one step changes the innovation by the factor ``1 - dt k3 |grad_c|^2``;
+    ``k3 = 1 / (dt |grad_c|^2)`` zeroes it in one step (deadbeat), a larger k3 overshoots and beyond twice
+    that diverges.
+    """
+    return 1.0 / (dt * float(grad_c @ grad_c))
+
+
+def k3_adaptive(innov: float, grad_c: np.ndarray, k2: float, dt: float) -> float:
+    """Adaptive observer gain of Remark 3, guarded: ``k3 = min(k2 / |innov grad_c|, 1 / (dt |grad_c|^2))``.
+
+    Unguarded, the correction term ``-k3 grad_c innov`` of (15) has constant length k2 (x_hat moves towards
+    the front at speed k2) and k3 is infinite on the front, where innov = 0. The cap `k3_limit` takes over
+    once ``|innov| < dt k2 |grad_c|``: there the step is deadbeat instead of chattering across the front,
+    and the denominator is never divided by when it vanishes.
+    """
+    cap = k3_limit(grad_c, dt)
+    denom = abs(innov) * math.hypot(grad_c[0], grad_c[1])
+    return cap if k2 >= cap * denom else k2 / denom
+
+
+def observer(x_r: np.ndarray, c_r: float, grad_c: np.ndarray, laplacian_c: float, v: np.ndarray,
+             x_hat: np.ndarray, v_d: float, k: float, c0: float, k3: float,
+             advection: Advection = "derived") -> np.ndarray:
+    """Observer (15) (and (17b), (19b) with v_d = k4_i): the rate of the estimate x_hat.
+
+    ``x_hat_dot = front_velocity(grad_c, laplacian_c, v, v_d, k) - k3 grad_c (grad_c^T (x_hat - x_r) + c_r - c0)``
+
+    Returns
+    -------
+    x_hat_dot : ndarray, shape (2,)
+    """
+    innov = innovation(x_r, c_r, grad_c, x_hat, c0)
+    return front_velocity(grad_c, laplacian_c, v, v_d, k, advection) - (k3 * innov) * grad_c
+
+
+def control(x_r: np.ndarray, x_hat: np.ndarray, x_hat_dot: np.ndarray, k6: float) -> np.ndarray:
+    """Tracking control (16) (and (17a), (19a)): ``u = x_hat_dot - k6 (x_r - x_hat)`` (Remark 4)."""
+    return x_hat_dot - k6 * (x_r - x_hat)
+
+
+def track(x_r: np.ndarray, c_r: float, grad_c: np.ndarray, laplacian_c: float, v: np.ndarray,
+          x_hat: np.ndarray, v_d: float, k: float, c0: float, k3: float, k6: float,
+          advection: Advection = "derived") -> tuple[np.ndarray, np.ndarray]:
+    """Observer (15) and control (16) of one robot.
+
+    Returns
+    -------
+    x_hat_dot : ndarray, shape (2,)
+    u : ndarray, shape (2,)
+        World-frame velocity command of the single integrator (4).
+    """
+    x_hat_dot = observer(x_r, c_r, grad_c, laplacian_c, v, x_hat, v_d, k, c0, k3, advection)
+    return x_hat_dot, control(x_r, x_hat, x_hat_dot, k6)
+
+
+def k4_boundary(x_hat_i: np.ndarray, x_hat_other: np.ndarray, grad_c: np.ndarray, k7: float,
+                law: Law = "default") -> float:
+    """Tangential speed of a boundary robot after the switch, (18).
+
+    ``paper``:   ``k4_i = k7 |d| sign(d^T A grad_c)``, d = x_hat_i - x_hat_other, as printed: moving along
+    +A grad_c when the partner is behind, it pushes the two boundary robots apart.
+    ``default``: the opposite sign, ``k4_i = -k7 |d| sign(d^T A grad_c)``: the pair closes at 2 k7 |d| and
+    stays together, as the text around (18) describes ("stop patrolling and stay together").
+    The paper evaluates grad_c at x_hat_i, which the robot cannot measure; as in (15) it is taken at x_r.
+    """
+    d = x_hat_i - x_hat_other
+    k4 = k7 * math.hypot(d[0], d[1]) * float(np.sign(d @ (A @ grad_c)))
+    return k4 if law == "paper" else -k4
+
+
+def k4_follower(x_hat_prev: np.ndarray, a_grad_c_prev: np.ndarray, x_hat_i: np.ndarray,
+                grad_c: np.ndarray, x_hat_next: np.ndarray, a_grad_c_next: np.ndarray, k5: float,
+                law: Law = "default") -> float:
+    """Tangential speed of follower i from its chain neighbours i-1 and i+1, (19c).
+
+    ``paper``:   ``k5 (x_hat_{i-1}^T A grad_c_{i-1} + x_hat_{i+1}^T A grad_c_{i+1} - 2 x_hat_i^T A grad_c_i)
+    / |A grad_c_i|`` as printed. It projects absolute positions, so it depends on where the origin is.
+    ``default``: ``k5 ((x_hat_{i-1} - x_hat_i) + (x_hat_{i+1} - x_hat_i))^T t_i``, t_i = A grad_c_i / |A grad_c_i|:
+    the neighbours' relative displacements on the robot's own tangent, a discrete Laplacian along the
+    front that spreads the chain evenly and does not see the origin (`a_grad_c_*` are then unused).
+    """
+    if law == "paper":
+        a_i = A @ grad_c
+        s = x_hat_prev @ a_grad_c_prev + x_hat_next @ a_grad_c_next - 2.0 * (x_hat_i @ a_i)
+        return k5 * float(s) / math.hypot(a_i[0], a_i[1])
+    return k5 * float(((x_hat_prev - x_hat_i) + (x_hat_next - x_hat_i)) @ tangent(grad_c))
+
+
+def rotation(theta: float) -> np.ndarray:
+    """R(theta) of the kinematics (2), shape (2, 2): body frame to world frame."""
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def body_velocity(u: np.ndarray, theta: float) -> np.ndarray:
+    """Surge and sway (3): ``tau = R(theta)^T u``, so that (2) gives x_r_dot = u whatever theta (4)."""
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([c * u[0] + s * u[1], -s * u[0] + c * u[1]])
+
+
+def wrap(angle: float) -> float:
+    """Angle wrapped to [-pi, pi)."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def heading_rate(u: np.ndarray, theta: float, k_theta: float) -> float:
+    """Heading law (ours; the paper leaves theta free): ``r = k_theta wrap(atan2(u_2, u_1) - theta)``.
+
+    Turns the surge axis towards the commanded velocity; r = 0 when |u| <= TINY_U. Tracking does not depend
+    on it: R(theta) R(theta)^T = I in (2)-(3).
+    """
+    if math.hypot(u[0], u[1]) <= TINY_U:
+        return 0.0
+    return k_theta * wrap(math.atan2(u[1], u[0]) - theta)
+
+
+def saturate(u: np.ndarray, v_max: float | None) -> tuple[np.ndarray, bool]:
+    """Scale u down to length v_max when it is longer; the flag says whether it was."""
+    speed = math.hypot(u[0], u[1])
+    if v_max is None or speed <= v_max:
+        return u, False
+    return u * (v_max / speed), True
+
+
+def mode(x_r: np.ndarray, theta: float, c_r: float, grad_c: np.ndarray, laplacian_c: float,
+         v: np.ndarray, grad_min: float) -> str:
+    """Which law applies: ``"track"`` (15)-(19), ``"climb"`` (off the plume) or ``"hold"``.
+
+    - ``"hold"``: a reading is not finite, or grad_c is exactly zero (no direction to go): u = 0;
+    - ``"climb"``: 0 < |grad_c| < grad_min: c and its gradient vanish away from the plume, the divisions by
+      |grad_c| in (9) would blow up: go up the gradient instead (`climb`);
+    - ``"track"``: otherwise.
+    """
+    readings = (x_r[0], x_r[1], theta, c_r, grad_c[0], grad_c[1], laplacian_c, v[0], v[1])
+    if not all(math.isfinite(r) for r in readings):
+        return "hold"
+    g = math.hypot(grad_c[0], grad_c[1])
+    if g == 0.0:
+        return "hold"
+    return "climb" if g < grad_min else "track"
+
+
+def climb(grad_c: np.ndarray, climb_speed: float, v_max: float | None) -> np.ndarray:
+    """Off-plume motion: up the gradient at climb_speed (capped by v_max). Requires grad_c != 0."""
+    speed = climb_speed if v_max is None else min(climb_speed, v_max)
+    return speed * (grad_c / math.hypot(grad_c[0], grad_c[1]))  # this order: no overflow for subnormal grad_c
