@@ -95,7 +95,8 @@ class World:
         out = []
         noise = self.sc.robots.noise
         for j, rid in enumerate(self.ids):
-            s = sample.row(j)
+            s = Sample(c=sample.c[j:j + 1], grad_c=sample.grad_c[j:j + 1], laplacian_c=sample.laplacian_c[j:j + 1],
+                       v=sample.v[j:j + 1])
             if noise.c or noise.grad_c or noise.laplacian_c or noise.v:
                 s = add_noise(s, noise, np.random.default_rng([self.sc.seed, k, rid]))
             out.append(Sensors(step=k, t=t, id=rid, x=(float(self.x[j, 0]), float(self.x[j, 1])),

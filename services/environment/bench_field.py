@@ -1,0 +1,157 @@
+"""Benchmark "field physics": one tick of (1) by `Transport.step` against py-pde, side by side.
+
+Both solve ``dc/dt = k laplacian c - v . grad c`` on the paper grid (200 x 100 cells on [0, 20] x [0, 10],
+k = 0.5, tick dt = 0.01) in a closed box stirred by one steady vortex of speed ~1, built from a stream function
+on the grid nodes (so its discrete divergence is zero to round-off and it does not depend on the flow solver).
+No sources, so that the equation is the same on both sides.
+
+- ours: MUSCL-MC finite volumes with SSP-RK(s, 2), the sub-steps and stages chosen by `Transport.plan`;
+- py-pde: its numba-compiled explicit Euler stepper with central differences (`pde.PDE` with the centre-averaged
+  velocity as constant fields, zero-flux boundaries), the tick split into the equal steps its diffusive limit
+  ``h^2 / (4 k)`` needs (with the same safety factor as ours). Its numba compilation is done before timing.
+
+Each repeat times `--ticks` ticks of each solver in turn; the table gives the medians over `--repeats`.
+py-pde is the optional "bench" extra: without it, one line says so and the exit code is 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from schemas.scenario import Plume
+from services.environment.grid import FaceVelocity, Grid
+from services.environment.transport import CFL, Transport
+
+
+def vortex(grid: Grid, speed: float) -> FaceVelocity:
+    """One closed-box vortex, psi = A sin(pi x / Lx) sin(pi y / Ly) on the nodes, max |u| = speed.
+
+    u = d psi / dy and v = -d psi / dx as differences along each face: zero discrete divergence, zero normal
+    velocity on the walls (psi = 0 there).
+    """
+    lx, ly = grid.x1 - grid.x0, grid.y1 - grid.y0
+    psi = (speed * ly / np.pi) * np.outer(np.sin(np.pi * (grid.yf - grid.y0) / ly),
+                                          np.sin(np.pi * (grid.xf - grid.x0) / lx))
+    psi[0, :] = psi[-1, :] = psi[:, 0] = psi[:, -1] = 0.0
+    return FaceVelocity(grid, np.diff(psi, axis=0) / grid.hy, -np.diff(psi, axis=1) / grid.hx)
+
+
+def initial_field(grid: Grid) -> np.ndarray:
+    X, Y = grid.centers()
+    return np.exp(-((X - 6.0) ** 2 + (Y - 4.0) ** 2) / 2.0)
+
+
+def _median_ms(step: Callable[[], None], ticks: int, repeats: int) -> list[float]:
+    """Wall time per tick of `ticks` calls, one figure per repeat (ms)."""
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(ticks):
+            step()
+        out.append((time.perf_counter() - t0) / ticks * 1e3)
+    return out
+
+
+class _Ours:
+    def __init__(self, grid: Grid, k: float, vel: FaceVelocity, dt: float) -> None:
+        self.transport = Transport(grid, Plume(k=k))
+        self.vel, self.dt = vel, dt
+        self.c = initial_field(grid)
+        self.n, self.s = self.transport.plan(vel, dt)
+
+    def tick(self) -> None:
+        self.c = self.transport.step(self.c, self.vel, self.dt)
+
+
+class _PyPDE:
+    def __init__(self, pde, grid: Grid, k: float, vel: FaceVelocity, dt: float) -> None:
+        g = pde.CartesianGrid([[grid.x0, grid.x1], [grid.y0, grid.y1]], [grid.nx, grid.ny])
+        uc, vc = vel.at_centers()                       # py-pde stores fields as [x, y]: transpose ours
+        consts = {"u": pde.ScalarField(g, uc.T), "v": pde.ScalarField(g, vc.T)}
+        eq = pde.PDE({"c": f"{k!r} * laplace(c) - u * d_dx(c) - v * d_dy(c)"}, consts=consts,
+                     bc={"derivative": 0})
+        limit = CFL / (2.0 * k * (1.0 / grid.hx**2 + 1.0 / grid.hy**2))
+        self.n = math.ceil(dt / limit)
+        self.stepper = pde.EulerSolver(eq, backend="numba", adaptive=False).make_stepper(
+            pde.ScalarField(g, 0.0), dt=dt / self.n)
+        self.state = pde.ScalarField(g, initial_field(grid).T)
+        self.dt, self.t = dt, 0.0
+
+    def tick(self) -> None:
+        self.t = self.stepper(self.state, self.t, self.t + self.dt)
+
+    @property
+    def c(self) -> np.ndarray:
+        return self.state.data.T
+
+
+def run(*, nx: int = 200, ny: int = 100, dt: float = 0.01, k: float = 0.5, speed: float = 1.0,
+        ticks: int = 20, repeats: int = 7, agree_time: float = 1.0) -> dict:
+    """Time both solvers; returns the figures `main` prints. Needs py-pde (ImportError otherwise)."""
+    import pde  # noqa: PLC0415  (optional dependency, the "bench" extra)
+
+    grid = Grid(0.0, 20.0, 0.0, 10.0, nx, ny)
+    vel = vortex(grid, speed)
+    ours = _Ours(grid, k, vel, dt)
+    t0 = time.perf_counter()
+    ref = _PyPDE(pde, grid, k, vel, dt)                 # builds and numba-compiles the stepper
+    ref.tick()
+    compile_s = time.perf_counter() - t0
+    ours.tick()
+    # warm-up and check: advanced from the same start over `agree_time`, how far apart the two land
+    for _ in range(round(agree_time / dt) - 1):
+        ours.tick()
+        ref.tick()
+    diff = float(np.linalg.norm(ours.c - ref.c) / np.linalg.norm(ref.c))
+    ours_ms, ref_ms = [], []
+    for _ in range(repeats):
+        ours_ms += _median_ms(ours.tick, ticks, 1)
+        ref_ms += _median_ms(ref.tick, ticks, 1)
+    return {"grid": (nx, ny), "dt": dt, "k": k, "speed": speed, "ticks": ticks, "repeats": repeats,
+            "ours_ms": float(np.median(ours_ms)), "pypde_ms": float(np.median(ref_ms)),
+            "ours_plan": (ours.n, ours.s), "pypde_steps": ref.n, "compile_s": compile_s,
+            "agree_time": agree_time, "rel_l2_difference": diff, "pypde_version": pde.__version__}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`plume-bench field`: print ours vs py-pde ms per field tick."""
+    p = argparse.ArgumentParser(prog="plume-bench field", description=__doc__.splitlines()[0])
+    p.add_argument("--nx", type=int, default=200)
+    p.add_argument("--ny", type=int, default=100)
+    p.add_argument("--dt", type=float, default=0.01, help="tick length (default 0.01)")
+    p.add_argument("--k", type=float, default=0.5, help="diffusion coefficient (default 0.5)")
+    p.add_argument("--speed", type=float, default=1.0, help="vortex speed (default 1)")
+    p.add_argument("--ticks", type=int, default=20, help="ticks per timed repeat (default 20)")
+    p.add_argument("--repeats", type=int, default=7, help="repeats; the median is shown (default 7)")
+    a = p.parse_args(argv)
+    try:
+        import pde  # noqa: F401, PLC0415
+    except ImportError:
+        print("py-pde is not installed (optional 'bench' extra: pip install 'plume-cosim[bench]'); nothing to compare")
+        return 2
+    print("compiling py-pde's stepper with numba (a few seconds to ~30 s) ...", flush=True)
+    r = run(nx=a.nx, ny=a.ny, dt=a.dt, k=a.k, speed=a.speed, ticks=a.ticks, repeats=a.repeats)
+    n, s = r["ours_plan"]
+    print(f"field step: {a.nx} x {a.ny} cells, dt = {a.dt}, k = {a.k}, vortex |v| <= {a.speed}; "
+          f"median of {a.repeats} x {a.ticks} ticks (py-pde {r['pypde_version']} compiled in {r['compile_s']:.1f} s)")
+    rows = [("solver", "scheme per tick", "rhs evals", "ms/step"),
+            ("ours (numpy)", f"MUSCL-MC FV, SSP-RK({s},2) x {n}", str(n * s), f"{r['ours_ms']:.3f}"),
+            ("py-pde (numba)", f"central FD, Euler x {r['pypde_steps']}", str(r["pypde_steps"]),
+             f"{r['pypde_ms']:.3f}")]
+    widths = [max(len(row[i]) for row in rows) for i in range(4)]
+    for row in rows:
+        cells = [cell.ljust(w) for cell, w in zip(row[:3], widths[:3], strict=True)]
+        print("  ".join([*cells, row[3].rjust(widths[3])]))
+    print(f"ratio ours / py-pde: {r['ours_ms'] / r['pypde_ms']:.2f}")
+    print(f"after {r['agree_time']:g} s from the same start: relative L2 difference of the two fields "
+          f"{r['rel_l2_difference']:.2e}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

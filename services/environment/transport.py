@@ -1,0 +1,261 @@
+"""Advection-diffusion (1) of the concentration by finite volumes on the MAC grid.
+
+Equation (1), in conservative form for a divergence-free flow,
+
+    dc/dt + div(v c) = k laplacian(c),
+
+integrated over each cell of `Grid`, with the fluxes through the faces taken from `FaceVelocity`:
+
+- advection: MUSCL upwind, the state on each side of a face reconstructed from the cell average and a slope
+  limited by the monotonised-central (MC) limiter, ``s = minmod(2 a, 2 b, (a + b) / 2)`` with a, b the backward
+  and forward differences; second order where c is smooth, first order at extrema and in the cell next to
+  the boundary (its slope is zero);
+- diffusion: central, ``k (c[i] - c[i-1]) / h`` through each interior face (second order);
+- time: fully explicit, the s-stage second-order strong-stability-preserving Runge-Kutta method SSP-RK(s, 2)
+  (Heun's method for s = 2; Ketcheson 2008), each stage a forward-Euler step of h / (s - 1). A tick `dt` is
+  split into `n` equal sub-steps of `s <= MAX_STAGES` stages, with every forward-Euler stage inside the limit
+  `Transport.max_euler_step` under which it is a convex combination of old values: then every stage, and so the
+  whole tick, keeps c >= 0 and, when the discrete divergence of the face velocity is zero, c <= max(c, source_c).
+  Any dt is therefore stable; a long tick only costs more sub-steps. More stages per sub-step stretch the
+  allowed sub-step to (s - 1) Euler steps for s evaluations (Heun: 1 for 2), which saves a third of the work
+  of the default tick (dt = 0.01, k = 0.5, h = 0.1: one sub-step of 4 stages instead of 3 Heun steps).
+
+Boundaries (the faces of the domain): the advective flux is ``u c`` with c upwinded, i.e. the boundary cell's
+value where the flow leaves and c = 0 where it enters; a wall (zero normal velocity) passes nothing. The diffusive
+flux through the boundary is zero. In a closed box without sources the total mass ``sum(c) hx hy`` is then
+conserved to round-off.
+
+Sources: every cell whose centre lies within `source_radius` of a source point, and always the cell containing
+the point, is reset to `source_c` after every Runge-Kutta stage of every sub-step (a Dirichlet condition imposed
+by reset, as the paper's "fixed value of the concentration at sources").
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from schemas.scenario import Plume
+from services.environment.grid import FaceVelocity, Grid
+
+#: fraction of the forward-Euler positivity limit taken by each stage.
+CFL = 0.9
+#: most stages of SSP-RK(s, 2) per sub-step; more stages buy little and let the time error grow.
+MAX_STAGES = 5
+
+
+class _Fluxes:
+    """Face fluxes normal to axis 0 of an (m, p) field, in preallocated work arrays.
+
+    Allocation-free calls: fresh ~160 kB temporaries per operation doubled the cost here. The x-direction is
+    computed on a transposed copy, so that every operation runs on contiguous rows (twice as fast as on
+    column slices); both directions draw their scratch arrays from one shared `pool` to stay in cache.
+    The returned array is overwritten by the next call of any instance sharing the pool.
+    """
+
+    def __init__(self, m: int, p: int, pool: list[np.ndarray]) -> None:
+        if m < 3:
+            raise ValueError(f"need at least 3 cells along each axis, got {m}")
+
+        def scratch(i: int, rows: int) -> np.ndarray:
+            return pool[i][: rows * p].reshape(rows, p)
+
+        self.d, self.ad, self.sg = scratch(0, m - 1), scratch(1, m - 1), scratch(2, m - 1)
+        self.q, self.mag = scratch(3, m - 2), scratch(4, m - 2)
+        self.f = scratch(5, m + 1)
+        self.half = np.zeros((m, p))                # half the limited slope; stays zero in the two end cells
+
+    def __call__(self, c: np.ndarray, up: np.ndarray, um: np.ndarray, kh: float) -> np.ndarray:
+        """Flux divided by the cell size through each face normal to axis 0.
+
+        Parameters
+        ----------
+        c : (m, p) cell averages.
+        up, um : (m + 1, p) positive and negative parts of the face-normal velocity, divided by the cell size h.
+        kh : k / h^2.
+
+        Returns
+        -------
+        (m + 1, p) ``(u c_upwind - k dc/dn) / h`` per face. Interior faces take the MUSCL states ``c +- s/2`` with
+        the MC slope ``s = minmod(2 a, 2 b, (a + b) / 2)``; the boundary faces carry the boundary cell's value where
+        the flow leaves, nothing where it enters (inflow c = 0), and no diffusion.
+        """
+        d, ad, sg, q, mag, half, f = self.d, self.ad, self.sg, self.q, self.mag, self.half, self.f
+        np.subtract(c[1:], c[:-1], out=d)              # jumps at the interior faces
+        np.add(d[:-1], d[1:], out=q)                   # a + b for the interior cells
+        np.abs(q, out=q)
+        np.abs(d, out=ad)
+        np.minimum(ad[:-1], ad[1:], out=mag)
+        mag *= 4.0
+        np.minimum(mag, q, out=mag)                    # 2 min(2|a|, 2|b|, |a + b|/2)
+        np.sign(d, out=sg)
+        hin = half[1:-1]
+        np.add(sg[:-1], sg[1:], out=hin)               # sign(a) + sign(b): +-2, or 0 at an extremum
+        hin *= mag
+        hin *= 0.125
+        left, right, fin = ad, sg, f[1:-1]             # ad and sg are free again
+        np.add(c[:-1], half[:-1], out=left)
+        np.multiply(up[1:-1], left, out=fin)
+        np.subtract(c[1:], half[1:], out=right)
+        right *= um[1:-1]
+        fin += right
+        d *= kh
+        fin -= d
+        np.multiply(um[0], c[0], out=f[0])
+        np.multiply(up[-1], c[-1], out=f[-1])
+        return f
+
+
+class Transport:
+    """Advection-diffusion (1), ``dc/dt + v . grad c = k laplacian c``, with fixed c at the sources.
+
+    Parameters
+    ----------
+    grid : the MAC grid; fields are cell-centred, shape (ny, nx).
+    plume : k, the sources (points, `source_c`, `source_radius`) and the optional initial puff.
+
+    Notes
+    -----
+    `step` is a pure function of its arguments, but the instance keeps work arrays: one instance per thread.
+    """
+
+    def __init__(self, grid: Grid, plume: Plume) -> None:
+        self.grid = grid
+        self.plume = plume
+        self.k = float(plume.k)
+        self.source_mask = self._source_mask()
+        nx, ny = grid.nx, grid.ny
+        self._diffusion_rate = 2.0 * self.k * (1.0 / grid.hx**2 + 1.0 / grid.hy**2)
+        self._kx, self._ky = self.k / grid.hx**2, self.k / grid.hy**2
+        pool = [np.zeros(max(nx + 1, ny + 1) * max(nx, ny)) for _ in range(6)]
+        self._fx, self._fy = _Fluxes(nx, ny, pool), _Fluxes(ny, nx, pool)
+        self._cT = np.zeros((nx, ny))
+        self._w, self._r = np.zeros((ny, nx)), np.zeros((ny, nx))
+        self._parts_buf = (np.zeros((nx + 1, ny)), np.zeros((nx + 1, ny)),
+                           np.zeros((ny + 1, nx)), np.zeros((ny + 1, nx)))
+        self._out_x, self._out_y = np.zeros((nx, ny)), np.zeros((ny, nx))
+
+    def _source_mask(self) -> np.ndarray:
+        g, p = self.grid, self.plume
+        X, Y = g.centers()
+        mask = np.zeros((g.ny, g.nx), dtype=bool)
+        for sx, sy in p.sources:
+            mask |= (X - sx) ** 2 + (Y - sy) ** 2 <= p.source_radius**2
+            i = min(max(math.floor((sx - g.x0) / g.hx), 0), g.nx - 1)
+            j = min(max(math.floor((sy - g.y0) / g.hy), 0), g.ny - 1)
+            mask[j, i] = True
+        return mask
+
+    def impose_sources(self, c: np.ndarray) -> np.ndarray:
+        """Reset the source cells of `c` to `source_c`, in place; returns `c`."""
+        c[self.source_mask] = self.plume.source_c
+        return c
+
+    def initial(self) -> np.ndarray:
+        """Initial field (ny, nx): ``a exp(-|x - x0|^2 / (2 sigma^2))`` at the cell centres if a puff is set,
+        else zeros; the sources imposed."""
+        g, puff = self.grid, self.plume.puff
+        c = np.zeros((g.ny, g.nx))
+        if puff is not None:
+            X, Y = g.centers()
+            r2 = (X - puff.center[0]) ** 2 + (Y - puff.center[1]) ** 2
+            with np.errstate(under="ignore"):       # the far tail underflows to 0, as it should
+                c = puff.amplitude * np.exp(-r2 / (2.0 * puff.sigma**2))
+        return self.impose_sources(c)
+
+    def _parts(self, vel: FaceVelocity) -> tuple[np.ndarray, ...]:
+        """u+/hx, u-/hx (transposed, (nx + 1, ny)), v+/hy, v-/hy ((ny + 1, nx)), in the work arrays."""
+        g = self.grid
+        if vel.u.shape != (g.ny, g.nx + 1) or vel.v.shape != (g.ny + 1, g.nx):
+            raise ValueError("face velocity does not fit the transport grid")
+        upx, umx, upy, umy = self._parts_buf
+        np.copyto(umx, vel.u.T)
+        np.maximum(umx, 0.0, out=upx)
+        np.minimum(umx, 0.0, out=umx)
+        np.maximum(vel.v, 0.0, out=upy)
+        np.minimum(vel.v, 0.0, out=umy)
+        upx *= 1.0 / g.hx
+        umx *= 1.0 / g.hx
+        upy *= 1.0 / g.hy
+        umy *= 1.0 / g.hy
+        return self._parts_buf
+
+    def _max_euler_step(self, parts: tuple[np.ndarray, ...]) -> float:
+        upx, umx, upy, umy = parts
+        ox = np.subtract(upx[1:], umx[:-1], out=self._out_x)
+        oy = np.subtract(upy[1:], umy[:-1], out=self._out_y)
+        # max over cells of the x plus the y outflow, bounded by the sum of the two maxima
+        return CFL / (2.0 * (float(ox.max()) + float(oy.max())) + self._diffusion_rate)
+
+    def max_euler_step(self, vel: FaceVelocity) -> float:
+        """Longest forward-Euler stage taken in `vel`: `CFL` times the limit under which c stays >= 0.
+
+        The MC-limited state on a face where the flow leaves cell i lies in [0, 2 c_i], so a forward-Euler
+        step keeps every cell a convex combination of old values when, for every cell,
+        ``dt (2 sum_out |u_f| / h_f + 2 k (1/hx^2 + 1/hy^2)) <= 1``, the sum over the faces the flow leaves by.
+        """
+        return self._max_euler_step(self._parts(vel))
+
+    def _plan(self, parts: tuple[np.ndarray, ...], dt: float) -> tuple[int, int]:
+        if not dt > 0.0:
+            return 0, 0
+        euler = dt / self._max_euler_step(parts) - 1e-9   # Euler stages the tick needs
+        n = max(1, math.ceil(euler / (MAX_STAGES - 1)))
+        return n, max(2, math.ceil(euler / n) + 1)
+
+    def plan(self, vel: FaceVelocity, dt: float) -> tuple[int, int]:
+        """(sub-steps n, stages s) `step` takes for a tick `dt` in `vel`: the fewest evaluations n s with
+        ``dt / n <= (s - 1) max_euler_step`` and s <= `MAX_STAGES`; (0, 0) for dt = 0."""
+        return self._plan(self._parts(vel), dt)
+
+    def substeps(self, vel: FaceVelocity, dt: float) -> int:
+        """Number of equal sub-steps `step` splits a tick `dt` into in the flow `vel` (see `plan`)."""
+        return self.plan(vel, dt)[0]
+
+    def rate(self, c: np.ndarray, vel: FaceVelocity) -> np.ndarray:
+        """Right-hand side ``-div(v c - k grad c)`` of (1) per cell, (ny, nx), as a new array."""
+        return self._rate(np.asarray(c, dtype=float), self._parts(vel), np.empty(np.shape(c)))
+
+    def _rate(self, c: np.ndarray, parts: tuple[np.ndarray, ...], out: np.ndarray) -> np.ndarray:
+        upx, umx, upy, umy = parts
+        fy = self._fy(c, upy, umy, self._ky)
+        np.subtract(fy[:-1], fy[1:], out=out)
+        np.copyto(self._cT, c.T)
+        fx = self._fx(self._cT, upx, umx, self._kx)
+        out += fx[:-1].T
+        out -= fx[1:].T
+        return out
+
+    def step(self, c: np.ndarray, vel: FaceVelocity, dt: float) -> np.ndarray:
+        """Advance `c` by one tick `dt` in the flow `vel`; returns a new field, `c` is not modified.
+
+        Parameters
+        ----------
+        c : (ny, nx) cell-centred concentration.
+        vel : face velocity on the same grid, held constant over the tick.
+        dt : tick length (>= 0), split into n equal sub-steps h of SSP-RK(s, 2) (`plan`):
+            ``w_0 = c``, ``w_i = w_{i-1} + h/(s-1) L(w_{i-1})`` for i = 1 .. s, ``c' = (c + (s-1) w_s) / s``,
+            the sources reset after each stage.
+        """
+        g = self.grid
+        if c.shape != (g.ny, g.nx):
+            raise ValueError(f"field shape {c.shape} does not fit grid {g.ny}x{g.nx}")
+        if dt < 0.0:
+            raise ValueError(f"dt must be >= 0, got {dt}")
+        out = np.array(c, dtype=float)
+        parts = self._parts(vel)
+        n, s = self._plan(parts, dt)
+        w, r = self._w, self._r
+        for _ in range(n):
+            np.copyto(w, out)
+            for _ in range(s):
+                self._rate(w, parts, r)
+                r *= dt / (n * (s - 1))
+                w += r
+                self.impose_sources(w)
+            out *= 1.0 / s
+            w *= (s - 1) / s
+            out += w
+            self.impose_sources(out)
+        return out
