@@ -38,6 +38,7 @@ def run(sc: Scenario, out: Path, params: BusParams, prefix: str = "plume",
         command: list[str] | None = None) -> int:
     keys = Keys(prefix)
     writer = RecordingWriter(out)
+    writer.start()
     for name, rec in run_metadata(sc, "plume-record", command).items():
         writer.add_metadata(name, rec)
     expected = {"env", "coordinator"} | {f"robot-{i}" for i in range(1, sc.robots.count + 1)}
