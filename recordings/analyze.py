@@ -39,6 +39,7 @@ class Analysis:
     spacing: np.ndarray | None
     diagnostics: list[Diagnostic]
     meta: dict[str, dict[str, str]]
+    front: dict | None = None   # the final front: its length, the chain's coverage of it, the boundary gap
     t_front: float | None = None
     track: metrics.Summary | None = None
     form: metrics.Summary | None = None
@@ -129,12 +130,31 @@ def analyze(rec: Recording) -> Analysis:
     a.track = metrics.summarise(a.t, track, rel, t_from)
     if a.formation is not None:
         a.form = metrics.summarise(a.t, a.formation, metrics.relative(a.formation, a.spacing), t_from)
+    a.front = final_front(rec, truths[-1])
     gaps = int(a.step[-1] - a.step[0] + 1) - len(np.unique(a.step))
     if gaps:
         a.notes.append(f"{gaps} steps missing between step {a.step[0]} and step {a.step[-1]}")
     if len(ids) != a.robots or truths[-1].ids != truths[0].ids:
         a.notes.append(f"robots changed during the run: {a.robots} at the start, {len(truths[-1].ids)} at the end")
     return a
+
+
+def final_front(rec: Recording, last: Truth) -> dict | None:
+    """At the last step: the c0 front the robots are on (from the last field snapshot), its length, the share of
+    it the chain spans (sum of neighbour distances / front length) and the gap between the boundary robots."""
+    from recordings.front import chain_length, front_curves, nearest_curve  # noqa: PLC0415
+
+    fields = rec.fields()
+    if not fields or len(last.ids) < 2:
+        return None
+    t, c, geom = fields[-1]
+    x = np.asarray(last.x, dtype=float)
+    curve = nearest_curve(front_curves(c, geom, last.c0), x)
+    if curve is None:
+        return None
+    return {"t": float(t), "front_length": curve.length, "front_closed": curve.closed,
+            "chain_length": chain_length(x), "coverage": chain_length(x) / curve.length,
+            "boundary_gap": float(np.hypot(*(x[0] - x[-1])))}
 
 
 def truncation_line(a: Analysis) -> str | None:
@@ -168,6 +188,7 @@ def to_dict(a: Analysis) -> dict:
                       "unread_bytes": a.rec.unread_bytes, "steps_expected": a.steps_expected,
                       "steps_lost": a.steps_lost},
         "front_reached_at": a.t_front,
+        "final_front": a.front,
         "window": "from the first time the tracking error fell below 5 % of c0"
                   if a.t_front is not None else "whole run (the tracking error never fell below 5 % of c0)",
         "tracking_error": _index_json(a.t, a.tracking, a.track),
@@ -215,6 +236,7 @@ def table(a: Analysis) -> str:
              "",
              f"{'index':<22}{'final':>12}{'mean':>12}{'max':>12}   below 5 % from"]
     lines += [f"{n:<22}{f:>12}{m:>12}{x:>12}   {s}" if f else n for n, f, m, x, s in _index_rows(a)]
+    lines += ["", *end_lines(a)]
     if a.diagnostics:
         lines += ["", f"diagnostics ({len(a.diagnostics)})"]
         lines += [f"  t = {d.t:7.2f} s  {d.source:<14} {d.level:<8} {d.event}" for d in a.diagnostics]
@@ -222,6 +244,20 @@ def table(a: Analysis) -> str:
     if trunc:
         lines.append(trunc)
     return "\n".join(lines)
+
+
+def end_lines(a: Analysis) -> list[str]:
+    """The state at the last step, relative to the scales the paper's claims are about."""
+    c0 = float(a.c0[-1])
+    out = [f"at the end  tracking error {100 * a.tracking[-1] / c0:.3g} % of c0"]
+    if a.formation is not None and a.spacing is not None and math.isfinite(a.formation[-1]):
+        out[0] += (f", formation error {100 * a.formation[-1] / a.spacing[-1]:.3g} % of the mean spacing"
+                   f" ({a.spacing[-1]:.3g} m)")
+    if a.front is not None:
+        f = a.front
+        out.append(f"            front c = c0 {f['front_length']:.3g} m long ({'closed' if f['front_closed'] else 'open'}),"
+                   f" the chain spans {100 * f['coverage']:.3g} % of it; boundary robots {f['boundary_gap']:.3g} m apart")
+    return out
 
 
 def write_csv(a: Analysis, path: str | Path) -> None:

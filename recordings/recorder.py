@@ -20,7 +20,7 @@ from recordings.meta import run_metadata
 from schemas import messages as m
 from schemas.keys import Keys
 from schemas.scenario import Scenario
-from services.bus import BusParams, Node
+from services.bus import PARENT_GONE, BusParams, Node
 from services.runtime import Reporter
 
 STATS_WAIT_S = 10.0
@@ -62,6 +62,8 @@ def _record(node: Node, keys: Keys, writer: RecordingWriter, expected: set[str])
             key, data = node.inbox.get(timeout=timeout)
         except queue.Empty:
             break  # some participant died without its stats; the file still holds all that arrived
+        if key == PARENT_GONE:
+            break
         kind = keys.kind_of(key)
         msg = _decode(kind, data)
         if msg is None:

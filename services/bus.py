@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import queue
 import re
 import socket
+import threading
+import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -126,6 +129,18 @@ class Publisher:
         self._pub.undeclare()
 
 
+PARENT_GONE = "@parent-gone"  # inbox key: the plume-up that started this process has died
+
+
+def _watch_parent(inbox: queue.Queue, pid: int) -> None:
+    """plume-up sets PLUME_PARENT_PID; if that process disappears, tell the node's loop to finish."""
+    while True:
+        time.sleep(0.5)
+        if os.getppid() != pid:
+            inbox.put((PARENT_GONE, b""))
+            return
+
+
 class Node:
     """One process's session. Use as a context manager so the session is always closed."""
 
@@ -139,6 +154,9 @@ class Node:
         self.inbox: queue.Queue = queue.Queue()
         self._pubs: dict[str, Publisher] = {}
         self._keep: list[object] = []
+        parent = os.environ.get("PLUME_PARENT_PID")
+        if params.mode != "router" and parent and parent.isdigit():
+            threading.Thread(target=_watch_parent, args=(self.inbox, int(parent)), daemon=True).start()
 
     def __enter__(self) -> Node:
         return self

@@ -64,13 +64,14 @@ def add_scenario_args(p: argparse.ArgumentParser, required: bool = False, robots
     g.add_argument("--law", choices=["default", "paper"], default=None,
                    help="control law: 'default' (working forms) or 'paper' (as printed); overrides the scenario")
     g.add_argument("--seed", type=int, default=None, help="seed of the sensor noise (overrides the scenario)")
-    g.add_argument("--duration", type=positive_float, default=None, metavar="T",
-                   help="end time t_end in simulated seconds (overrides the scenario)")
+    g.add_argument("--duration", type=positive_float, default=None, metavar="D",
+                   help="simulated seconds the robots run, from their deployment (t_end = t_deploy + D)")
 
 
 def scenario_from_args(a: argparse.Namespace, name: str | None = None) -> scn.Scenario:
     sc = scn.load(name if name is not None else a.scenario)
-    return scn.with_overrides(sc, robots=getattr(a, "robots", None), law=a.law, seed=a.seed, t_end=a.duration)
+    t_end = None if a.duration is None else sc.clock.t_deploy + a.duration
+    return scn.with_overrides(sc, robots=getattr(a, "robots", None), law=a.law, seed=a.seed, t_end=t_end)
 
 
 def scenario_to_json(sc: scn.Scenario) -> bytes:

@@ -7,7 +7,7 @@ import time
 
 from schemas.keys import Keys
 from schemas.scenario import Scenario
-from services.bus import BusParams, Node, add_bus_args
+from services.bus import PARENT_GONE, BusParams, Node, add_bus_args
 from services.cli_common import UsageError, add_scenario_args, scenario_from_args, scenario_from_json
 
 
@@ -19,13 +19,15 @@ def add_node_args(p: argparse.ArgumentParser, robots: bool = True) -> None:
 
 
 def resolve_scenario(a: argparse.Namespace, params: BusParams) -> Scenario:
-    """--scenario (with overrides) if given, else ask the coordinator of the run (a remote agent needs only --connect)."""
+    """--scenario (with overrides) if given, else ask the run's coordinator (a remote agent needs only --connect)."""
     if a.scenario:
         return scenario_from_args(a)
     keys = Keys(a.prefix)
     end = time.monotonic() + a.wait
     with Node(params) as node:
         while time.monotonic() < end:
+            if not node.inbox.empty() and node.inbox.get()[0] == PARENT_GONE:
+                raise UsageError("plume-up is gone before the run started")
             data = node.query(keys.scenario, timeout=2.0)
             if data is not None:
                 return scenario_from_json(data)

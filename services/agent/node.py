@@ -14,7 +14,7 @@ from schemas.keys import Keys
 from schemas.scenario import Scenario
 from schemas.validate import decode
 from services.agent.model import AgentModel
-from services.bus import BusParams, Node
+from services.bus import PARENT_GONE, BusParams, Node
 from services.runtime import Reporter
 
 WAIT_LOG_S = 2.0
@@ -78,6 +78,8 @@ def run(sc: Scenario, rid: int, params: BusParams, prefix: str = "plume") -> int
                 if k < steps:
                     rep.log(f"step {k}: waiting for {', '.join(box.missing(k, model))}")
                 continue
+            if key == PARENT_GONE:
+                break
             msg, why = decode(keys, key, data)
             if msg is None:
                 rep.reject(k, 0.0, key, why)

@@ -15,7 +15,7 @@ from schemas import messages as m
 from schemas.keys import Keys
 from schemas.scenario import Scenario
 from schemas.validate import decode
-from services.bus import BusParams, Node
+from services.bus import PARENT_GONE, BusParams, Node
 from services.cli_common import scenario_to_json
 from services.runtime import Reporter
 
@@ -87,6 +87,8 @@ class Clock:
                 key, data = self.node.inbox.get(timeout=max(0.0, end - time.monotonic()))
             except queue.Empty:
                 return ", ".join(sorted(self._short(k) for k in self.want - self.alive))
+            if key == PARENT_GONE:
+                return "plume-up is gone"
             if key == ALIVE:
                 k, alive = data
                 (self.alive.add if alive else self.alive.discard)(k)
@@ -101,6 +103,8 @@ class Clock:
                 key, data = self.node.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
                 return self.late(k, seen)
+            if key == PARENT_GONE:
+                return "plume-up is gone"
             if key == ALIVE:
                 lost = self.on_liveliness(*data)
                 if lost:

@@ -34,6 +34,15 @@ from services.cli_common import (
 )
 
 CHILD_EXIT_WAIT_S = 20.0
+EXIT_TERMINATED = 143
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM: stop the run the way Ctrl-C does."""
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise Terminated
 
 
 @dataclass
@@ -48,7 +57,6 @@ class Run:
 
     last_step: int = -1
     stop: m.Stop | None = None
-    stats: dict[str, m.Stats] = field(default_factory=dict)
     diagnostics: list[m.Diagnostic] = field(default_factory=list)
 
 
@@ -59,21 +67,22 @@ def _spawn(name: str, module: str, args: list[str], log, env: dict) -> Child:
 
 
 def start_children(sc: Scenario, endpoint: str, prefix: str, out: Path, log, extra: list[str] | None = None,
-                   agents: bool = True) -> list[Child]:
-    """Recorder, coordinator, environment, robots; all but the coordinator ask the coordinator for the scenario."""
+                   agents: bool = True, kids: list[Child] | None = None) -> list[Child]:
+    """Recorder, coordinator, environment, robots; all but the coordinator ask the coordinator for the scenario.
+
+    Children are appended to `kids` as they start, so an interrupt half-way still lets the caller stop them all.
+    """
+    kids = [] if kids is None else kids
     bus = ["--connect", endpoint, "--prefix", prefix]
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "PLUME_PARENT_PID": str(os.getpid())}
     sc_file = out.with_suffix(".scenario.json")
     sc_file.write_bytes(msgspec.json.encode(sc))
-    kids = [
-        _spawn("recorder", "recordings", ["--out", str(out), *bus], log, env),
-        _spawn("coordinator", "services.coordinator", ["--scenario-json", str(sc_file), *bus, *(extra or [])],
-               log, env),
-        _spawn("env", "services.environment", bus, log, env),
-    ]
-    if agents:
-        kids += [_spawn(f"robot-{i}", "services.agent", ["--id", str(i), *bus], log, env)
-                 for i in range(1, sc.robots.count + 1)]
+    kids.append(_spawn("recorder", "recordings", ["--out", str(out), *bus], log, env))
+    kids.append(_spawn("coordinator", "services.coordinator", ["--scenario-json", str(sc_file), *bus, *(extra or [])],
+                       log, env))
+    kids.append(_spawn("env", "services.environment", bus, log, env))
+    for i in range(1, sc.robots.count + 1 if agents else 1):
+        kids.append(_spawn(f"robot-{i}", "services.agent", ["--id", str(i), *bus], log, env))
     return kids
 
 
@@ -125,8 +134,6 @@ def watch(node, keys: Keys, run: Run, kids: list[Child], sc: Scenario, progress:
                     bar.set_postfix_str(f"t={msg.t:.2f}s {sps:.0f} steps/s RTF {sps * sc.clock.dt:.2f}")
             elif isinstance(msg, m.Stop):
                 run.stop = msg
-            elif isinstance(msg, m.Stats):
-                run.stats[msg.source] = msg
             elif isinstance(msg, m.Diagnostic):
                 run.diagnostics.append(msg)
                 if msg.level == "error":
@@ -135,19 +142,23 @@ def watch(node, keys: Keys, run: Run, kids: list[Child], sc: Scenario, progress:
         bar.close()
 
 
-def published_total(run: Run, keys: Keys) -> int:
+def published_total(stats: list[m.Stats], keys: Keys) -> int:
     """Messages the participants published, except their final Stats (which report the counts)."""
     stats_prefix = keys.stats("")
-    return sum(n for st in run.stats.values() for k, n in st.published.items() if not k.startswith(stats_prefix))
+    return sum(n for st in stats for k, n in st.published.items() if not k.startswith(stats_prefix))
 
 
 def summarise(out: Path, run: Run, keys: Keys, wall_s: float) -> tuple[dict, str]:
-    """(summary as data, the analysis table) from the recording alone, plus the counts plume-up saw."""
+    """(summary as data, the analysis table) from the recording alone: what each participant says it
+    published (its Stats, the last message it sends; the recorder waits for all of them) against what the
+    recorder wrote."""
     from recordings.analyze import analyze, table, to_dict  # noqa: PLC0415
     from recordings.mcap_io import read_recording  # noqa: PLC0415
 
     rec = read_recording(out)
     stats_prefix = keys.stats("")
+    stats = [m.decoder(m.Stats).decode(data) for t in rec.topics if t.startswith(stats_prefix)
+             for _, data in rec.raw(t)]
     recorded = sum(n for t, n in rec.topics.items() if not t.startswith(stats_prefix) and not t.endswith("/rejected"))
     a = analyze(rec)
     d = to_dict(a)
@@ -155,7 +166,7 @@ def summarise(out: Path, run: Run, keys: Keys, wall_s: float) -> tuple[dict, str
         if d[e] is not None:
             d[e].pop("series", None)
     d.pop("metadata", None)
-    return ({"recording": str(out), "published": published_total(run, keys), "recorded": recorded,
+    return ({"recording": str(out), "published": published_total(stats, keys), "recorded": recorded,
              "wall_s": round(wall_s, 2), "analysis": d}, table(a))
 
 
@@ -207,15 +218,17 @@ def up(a) -> int:
     run = Run()
     t0 = time.monotonic()
     log_path = out.with_suffix(".log")
-    interrupted = False
+    interrupted = 0
+    kids: list[Child] = []
+    signal.signal(signal.SIGTERM, _terminate)
     with open_router([endpoint]) as node, open(log_path, "ab") as log:
-        for k in (keys.tick, keys.stop, keys.stats("*"), keys.diagnostics):
+        for k in (keys.tick, keys.stop, keys.diagnostics):
             node.subscribe(k)
-        kids = start_children(sc, endpoint, a.prefix, out, log)
         try:
+            start_children(sc, endpoint, a.prefix, out, log, kids=kids)
             watch(node, keys, run, kids, sc, progress=not a.no_progress)
-        except KeyboardInterrupt:
-            interrupted = True
+        except KeyboardInterrupt as e:
+            interrupted = EXIT_TERMINATED if isinstance(e, Terminated) else EXIT_INTERRUPTED
             node.put(keys.stop, m.encode(m.Stop(step=max(run.last_step, 0), t=0.0, reason="interrupted", ok=False)))
         finally:
             stop_children(kids)
@@ -223,7 +236,7 @@ def up(a) -> int:
     out.with_suffix(".scenario.json").unlink(missing_ok=True)
     if interrupted:
         print(f"interrupted: recording finished in {out}; logs in {log_path}", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return interrupted
     ok = run.stop is not None and run.stop.ok
     if not ok:
         reason = run.stop.reason if run.stop else "the coordinator exited without stopping the run"

@@ -13,7 +13,7 @@ from schemas import messages as m
 from schemas.keys import Keys
 from schemas.scenario import Scenario
 from schemas.validate import decode
-from services.bus import BusParams, Node
+from services.bus import PARENT_GONE, BusParams, Node
 from services.environment.world import World
 from services.runtime import Reporter
 
@@ -39,6 +39,9 @@ def run(sc: Scenario, params: BusParams, prefix: str = "plume", world: World | N
                     missing = sorted(set(world.ids) - set(cmds))
                     rep.log(f"step {collecting}: waiting for the commands of robots {missing}")
                 continue
+            if key == PARENT_GONE:
+                rep.log("plume-up is gone: stopping")
+                break
             msg, why = decode(keys, key, data)
             t_now = world.step_time(next_step)
             if msg is None:

@@ -1,0 +1,123 @@
+"""The in-process reference on the paper's scenarios meets the thresholds of the control-laws issue.
+
+Each run is the real `plume-sim` pipeline (World + AgentModel + MCAP) and the figures come from the
+recording alone, through the same analysis `plume-analyze` prints.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from recordings.analyze import analyze
+from recordings.front import front_curves, nearest_curve, winding
+from recordings.mcap_io import read_recording
+from schemas import scenario as scn
+from services.coordinator import sim
+
+
+def _run(tmp_path, name, **over):
+    sc = scn.with_overrides(scn.load(name), **over)
+    out = tmp_path / f"{name}.mcap"
+    sim.run(sc, out)
+    return sc, analyze(read_recording(out))
+
+
+@pytest.fixture(scope="module")
+def single(tmp_path_factory):
+    return _run(tmp_path_factory.mktemp("single"), "paper-single")
+
+
+@pytest.fixture(scope="module")
+def multi(tmp_path_factory):
+    return _run(tmp_path_factory.mktemp("multi"), "paper-multi")
+
+
+def test_single_robot_tracks_the_front_within_2_percent(single):
+    sc, a = single
+    c0 = sc.robots.control.c0
+    window = a.t >= 5.0
+    rms = np.sqrt(np.mean((a.tracking[window] / c0) ** 2))
+    assert rms <= 0.02, f"RMS front error over [5, 12] s is {100 * rms:.2f} % of c0"
+
+
+def test_single_robot_goes_all_the_way_around_the_front(single):
+    _, a = single
+    t, c, geom = a.rec.fields()[-1]
+    front = nearest_curve(front_curves(c, geom, float(a.c0[-1])), a.x[-1])
+    assert front is not None and front.closed
+    turns = abs(winding(a.x[:, 0, :], front.centroid)) / (2 * np.pi)
+    assert turns >= 1.0, f"the robot went {turns:.2f} times around the front"
+
+
+def test_thirty_robots_track_spread_and_cover_the_front(multi):
+    sc, a = multi
+    c = sc.robots.control
+    assert a.robots == 30 and a.t[-1] == pytest.approx(12.0)
+    window = a.t >= 4.0
+    rms = np.sqrt(np.mean(a.tracking[window] ** 2)) / c.c0
+    assert rms <= 0.02, f"group tracking error over [4, 12] s is {100 * rms:.2f} % of c0"
+    rel_form = a.formation[-1] / a.spacing[-1]
+    assert rel_form <= 0.05, f"formation error at 12 s is {100 * rel_form:.2f} % of the mean spacing"
+    f = a.front
+    assert f["front_closed"], "the c0 front the robots are on is one closed curve at 12 s"
+    assert f["boundary_gap"] <= 0.2 * c.l_dis
+    assert f["coverage"] >= 0.8, f"the chain spans {100 * f['coverage']:.1f} % of the front"
+
+
+def test_the_front_grows_and_the_sources_hold_their_concentration(multi):
+    sc, a = multi
+    fields = a.rec.fields()
+    lengths = []
+    for _, cfield, geom in (fields[0], fields[len(fields) // 2], fields[-1]):
+        assert cfield.min() >= 0.0
+        assert cfield.max() == pytest.approx(sc.plume.source_c, rel=1e-6)
+        lengths.append(sum(cv.length for cv in front_curves(cfield, geom, sc.robots.control.c0)))
+    assert lengths[0] < lengths[1] < lengths[2]
+
+
+def test_same_seed_gives_byte_identical_truth(tmp_path):
+    noisy = {"robots": {"noise": {"c": 1e-3, "grad_c": 1e-3, "laplacian_c": 1e-2, "v": 1e-2}}}
+    base = scn.load("paper-single")
+    sc = scn.with_overrides(_merge(base, noisy), t_end=3.0, seed=7)
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    sim.run(sc, a)
+    sim.run(sc, b)
+    ta, tb = read_recording(a).truth_raw(), read_recording(b).truth_raw()
+    assert len(ta) == 101 and [p[1] for p in ta] == [p[1] for p in tb]
+    c = scn.with_overrides(sc, seed=8)
+    sim.run(c, b)
+    assert [p[1] for p in read_recording(b).truth_raw()] != [p[1] for p in ta]
+
+
+def _merge(sc, patch):
+    import msgspec
+
+    raw = msgspec.to_builtins(sc)
+
+    def deep(d, p):
+        for k, v in p.items():
+            if isinstance(v, dict):
+                deep(d.setdefault(k, {}), v)
+            else:
+                d[k] = v
+
+    deep(raw, patch)
+    return msgspec.convert(raw, type=scn.Scenario)
+
+
+@pytest.mark.parametrize("law", ["default"])
+def test_noise_keeps_errors_bounded_and_growing_smoothly(tmp_path, law):
+    """Remark 5: with additive sensor noise the front error stays bounded and grows with the noise level."""
+    base = scn.with_overrides(scn.load("paper-single"), t_end=5.0, law=law)
+    rms = []
+    for level in (0.0, 1e-3, 3e-3, 1e-2):
+        sc = _merge(base, {"robots": {"noise": {"c": level, "grad_c": level, "laplacian_c": 10 * level,
+                                                "v": 10 * level}}})
+        out = tmp_path / f"noise-{level}.mcap"
+        sim.run(sc, out)
+        a = analyze(read_recording(out))
+        w = a.t >= 3.0
+        rms.append(float(np.sqrt(np.mean(a.tracking[w] ** 2)) / sc.robots.control.c0))
+    assert all(np.isfinite(rms)) and rms[-1] < 0.2, rms
+    assert rms[0] < rms[1] < rms[2] < rms[3], f"RMS front error (fraction of c0) by noise level: {rms}"

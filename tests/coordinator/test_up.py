@@ -1,0 +1,151 @@
+"""End to end: `plume-up` starts real processes on loopback; the distributed run equals the reference.
+
+Every test uses a free port, a timeout, and kills whatever it started, even when it fails.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from recordings.mcap_io import read_recording
+from schemas import scenario as scn
+from services.coordinator import sim
+from tests.conftest import processes_started_by
+
+pytestmark = pytest.mark.slow
+UP = [sys.executable, "-c", "from services.coordinator.up import main; raise SystemExit(main())"]
+
+
+def _start(args, **kw):
+    return subprocess.Popen([*UP, *args, "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True, **kw)
+
+
+def _finish(p, timeout):
+    try:
+        out, err = p.communicate(timeout=timeout)
+    finally:
+        _kill_all(p)
+    return p.returncode, out, err
+
+
+def _kill_all(p):
+    for pid in processes_started_by(p.pid):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    if p.poll() is None:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+
+
+def _truth_bytes(path):
+    return [raw for _, raw in read_recording(path).truth_raw()]
+
+
+@pytest.mark.parametrize(("robots", "scenario", "duration"), [(1, "paper-single", 3.0), (5, "paper-multi", 3.0)])
+def test_distributed_run_equals_the_reference(tmp_path, robots, scenario, duration):
+    out = tmp_path / "up.mcap"
+    p = _start(["--robots", str(robots), "--scenario", scenario, "--duration", str(duration), "--out", str(out),
+                "--json"])
+    try:
+        counted = 0
+        while p.poll() is None:  # while it runs: exactly one OS process per robot
+            agents = [pid for pid in processes_started_by(p.pid) if b"services.agent" in _cmdline(pid)]
+            counted = max(counted, len(agents))
+            time.sleep(0.2)
+        assert counted == robots
+    finally:
+        code, stdout, stderr = _finish(p, 120)
+    assert code == 0, stderr[-2000:]
+    summary = json.loads(stdout)
+    assert summary["published"] == summary["recorded"] > 0
+    ref = tmp_path / "sim.mcap"
+    sim.run(scn.with_overrides(scn.load(scenario), robots=robots, t_end=2.0 + duration), ref)
+    a, b = _truth_bytes(out), _truth_bytes(ref)
+    assert len(a) == round(duration / 0.01) + 1
+    assert a == b, "the distributed /truth differs from plume-sim's"
+
+
+def _cmdline(pid):
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read()
+    except OSError:
+        return b""
+
+
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_interrupt_stops_every_child_and_finishes_the_recording(tmp_path, sig, code):
+    out = tmp_path / "up.mcap"
+    p = _start(["--robots", "3", "--scenario", "paper-multi", "--duration", "60", "--out", str(out)])
+    try:
+        log = out.with_suffix(".log")
+        end = time.monotonic() + 60
+        while time.monotonic() < end and "participants joined" not in (log.read_text() if log.exists() else ""):
+            time.sleep(0.2)
+        time.sleep(1.0)
+        assert p.poll() is None
+        os.kill(p.pid, sig)
+        rc, _, err = _finish(p, 60)
+    finally:
+        _kill_all(p)
+    assert rc == code, err[-2000:]
+    assert "interrupted" in err and "Traceback" not in err
+    rec = read_recording(out)
+    assert not rec.truncated and len(rec.truth_raw()) > 10
+    assert processes_started_by(p.pid) == []
+
+
+def test_children_leave_when_plume_up_is_killed(tmp_path):
+    out = tmp_path / "up.mcap"
+    p = _start(["--robots", "2", "--scenario", "paper-multi", "--duration", "60", "--out", str(out)])
+    try:
+        log = out.with_suffix(".log")
+        end = time.monotonic() + 60
+        while time.monotonic() < end and "participants joined" not in (log.read_text() if log.exists() else ""):
+            time.sleep(0.2)
+        time.sleep(0.5)
+        kids = processes_started_by(p.pid)
+        assert len(kids) == 5
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        end = time.monotonic() + 15
+        while time.monotonic() < end and processes_started_by(p.pid):
+            time.sleep(0.2)
+        assert processes_started_by(p.pid) == []
+    finally:
+        _kill_all(p)
+    assert read_recording(out).truth_raw(), "the recorder finished what it had"
+
+
+@pytest.mark.parametrize(("args", "says"), [
+    (["--robots", "0"], "at least 1"),
+    (["--robots", "2", "--listen", "tcp/nonsense"], "not an endpoint"),
+    (["--robots", "2", "--scenario", "no-such"], "no such built-in"),
+    (["--robots", "2", "--duration", "-1"], "positive"),
+])
+def test_bad_command_line_is_one_line_and_exit_2(args, says):
+    r = subprocess.run([*UP, *args], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert says in r.stderr and r.stderr.strip().count("\n") == 0 and "Traceback" not in r.stderr
+
+
+def test_port_in_use_is_refused(tmp_path):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        r = subprocess.run([*UP, "--robots", "1", "--listen", f"tcp/127.0.0.1:{port}", "--out",
+                            str(tmp_path / "x.mcap")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "in use" in r.stderr and "Traceback" not in r.stderr
