@@ -36,6 +36,11 @@ class Keys:
         return f"{self.prefix}/env/done"
 
     @property
+    def env_status(self) -> str:
+        """Queryable of the environment: the step it is collecting and the robots it still waits for."""
+        return f"{self.prefix}/env/status"
+
+    @property
     def truth(self) -> str:
         return f"{self.prefix}/env/truth"
 

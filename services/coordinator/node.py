@@ -11,6 +11,8 @@ import queue
 import time
 from dataclasses import dataclass
 
+import msgspec
+
 from schemas import messages as m
 from schemas.keys import Keys
 from schemas.scenario import Scenario
@@ -43,7 +45,6 @@ def run(sc: Scenario, params: BusParams, prefix: str = "plume", startup_timeout:
         scenario_json = scenario_to_json(sc)
         node.serve(keys.scenario, lambda: scenario_json)
         node.subscribe(keys.env_done)
-        node.subscribe(keys.all_cmds)
         node.subscribe(keys.stop)
         node.watch_liveliness(keys.alive_all, lambda k, alive: node.inbox.put((ALIVE, (k, alive))))
         out = Clock(node, keys, rep, sc, recorder).run(startup_timeout)
@@ -97,12 +98,11 @@ class Clock:
     def wait_step(self, k: int) -> str:
         """'' when EnvDone(k) arrives; otherwise why the step failed."""
         deadline = time.monotonic() + self.sc.clock.deadline
-        seen: set[int] = set()
         while True:
             try:
                 key, data = self.node.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
-                return self.late(k, seen)
+                return self.late(k)
             if key == PARENT_GONE:
                 return "plume-up is gone"
             if key == ALIVE:
@@ -117,8 +117,6 @@ class Clock:
                 return ""
             elif isinstance(msg, m.Stop):
                 return f"stopped by another participant: {msg.reason}"
-            elif isinstance(msg, m.Command) and msg.step == k:
-                seen.add(msg.id)
 
     def on_liveliness(self, key: str, alive: bool) -> str:
         if alive:
@@ -127,8 +125,14 @@ class Clock:
         self.alive.discard(key)
         return self._short(key) if key in self.want else ""
 
-    def late(self, k: int, seen: set[int]) -> str:
-        late_robots = [i for i in self.ids if i not in seen]
-        who = (f"robots {late_robots} have not sent their command" if late_robots and k < self.sc.clock.steps
-               else "the environment has not finished the step")
+    def late(self, k: int) -> str:
+        """Name who is late: the environment says which robots' commands it still waits for."""
+        data = self.node.query(self.keys.env_status, timeout=1.0)
+        status = msgspec.json.decode(data) if data else None
+        if status is None:
+            who = "the environment does not answer"
+        elif status["step"] == k and status["missing"]:
+            who = f"robots {status['missing']} have not sent their command of step {k}"
+        else:
+            who = f"the environment has not finished step {k} (it is at step {status['step']})"
         return f"step {k} (t = {self.t(k):.2f} s) missed its {self.sc.clock.deadline:g} s deadline: {who}"

@@ -142,13 +142,20 @@ def watch(node, keys: Keys, run: Run, kids: list[Child], sc: Scenario, progress:
         bar.close()
 
 
-def published_total(stats: list[m.Stats], keys: Keys) -> int:
-    """Messages the participants published, except their final Stats (which report the counts)."""
+def bus_counts(stats: list[m.Stats], recorded: dict[str, int], keys: Keys) -> tuple[int, int, list[str]]:
+    """(published, recorded, keys that differ) over every key a participant published, except the Stats
+    themselves (they carry the counts). Views the recorder derives are not bus traffic and are not counted."""
     stats_prefix = keys.stats("")
-    return sum(n for st in stats for k, n in st.published.items() if not k.startswith(stats_prefix))
+    published: dict[str, int] = {}
+    for st in stats:
+        for k, n in st.published.items():
+            if not k.startswith(stats_prefix):
+                published[k] = published.get(k, 0) + n
+    differ = sorted(k for k, n in published.items() if recorded.get(k, 0) != n)
+    return sum(published.values()), sum(recorded.get(k, 0) for k in published), differ
 
 
-def summarise(out: Path, run: Run, keys: Keys, wall_s: float) -> tuple[dict, str]:
+def summarise(out: Path, keys: Keys, wall_s: float) -> tuple[dict, str]:
     """(summary as data, the analysis table) from the recording alone: what each participant says it
     published (its Stats, the last message it sends; the recorder waits for all of them) against what the
     recorder wrote."""
@@ -156,22 +163,21 @@ def summarise(out: Path, run: Run, keys: Keys, wall_s: float) -> tuple[dict, str
     from recordings.mcap_io import read_recording  # noqa: PLC0415
 
     rec = read_recording(out)
-    stats_prefix = keys.stats("")
-    stats = [m.decoder(m.Stats).decode(data) for t in rec.topics if t.startswith(stats_prefix)
+    stats = [m.decoder(m.Stats).decode(data) for t in rec.topics if t.startswith(keys.stats(""))
              for _, data in rec.raw(t)]
-    recorded = sum(n for t, n in rec.topics.items() if not t.startswith(stats_prefix) and not t.endswith("/rejected"))
+    published, recorded, differ = bus_counts(stats, rec.topics, keys)
     a = analyze(rec)
     d = to_dict(a)
     for e in ("tracking_error", "formation_error"):
         if d[e] is not None:
             d[e].pop("series", None)
     d.pop("metadata", None)
-    return ({"recording": str(out), "published": published_total(stats, keys), "recorded": recorded,
-             "wall_s": round(wall_s, 2), "analysis": d}, table(a))
+    return ({"recording": str(out), "published": published, "recorded": recorded, "differ": differ,
+             "participants_reporting": len(stats), "wall_s": round(wall_s, 2), "analysis": d}, table(a))
 
 
 def print_summary(s: dict, text: str) -> None:
-    same = "equal" if s["published"] == s["recorded"] else "MISMATCH"
+    same = "equal" if s["published"] == s["recorded"] else f"MISMATCH on {', '.join(s['differ'][:5])}"
     print(text)
     print(f"messages    published {s['published']}, recorded {s['recorded']} ({same})")
     print(f"wall time   {s['wall_s']:.1f} s")
@@ -242,9 +248,13 @@ def up(a) -> int:
         reason = run.stop.reason if run.stop else "the coordinator exited without stopping the run"
         print(f"run failed: {reason}; recording in {out}, logs in {log_path}", file=sys.stderr)
         return 3
-    s, text = summarise(out, run, keys, wall)
+    s, text = summarise(out, keys, wall)
+    expected = sc.robots.count + 2  # robots, environment, coordinator
+    if s["participants_reporting"] != expected:
+        s["differ"].append(f"{expected - s['participants_reporting']} participants sent no counts")
+        s["recorded"] = -1
     if a.json:
         print(msgspec.json.encode(s).decode())
     else:
         print_summary(s, text)
-    return 0 if s["published"] == s["recorded"] else 4
+    return 0 if s["published"] == s["recorded"] and not s["differ"] else 4

@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 import queue
 
+import msgspec
+
 from schemas import messages as m
 from schemas.keys import Keys
 from schemas.scenario import Scenario
@@ -28,6 +30,8 @@ def run(sc: Scenario, params: BusParams, prefix: str = "plume", world: World | N
         rep = Reporter(node, keys, "env")
         for k in (keys.tick, keys.stop, keys.topology, keys.all_cmds):
             node.subscribe(k)
+        status = {"step": None, "missing": []}
+        node.serve(keys.env_status, lambda: msgspec.json.encode(status))
         node.token(keys.alive("env"))
         rep.log(f"ready: {len(world.ids)} robots, {steps} steps, grid {world.grid.nx}x{world.grid.ny}")
         next_step, collecting, cmds = 0, None, {}
@@ -61,16 +65,18 @@ def run(sc: Scenario, params: BusParams, prefix: str = "plume", world: World | N
                     continue
                 collecting, cmds = msg.step, {}
                 _publish_step(node, keys, world, msg.step)
+                if msg.step < steps:
+                    world.advance()  # the field does not wait for the robots: advance it while they compute
             elif isinstance(msg, m.Command):
                 why = _check_command(msg, collecting, cmds, world)
                 if why:
                     rep.reject(next_step, t_now, key, why)
                     continue
                 cmds[msg.id] = msg
+            status["step"], status["missing"] = collecting, sorted(set(world.ids) - set(cmds))
             if collecting is not None and (collecting == steps or len(cmds) == len(world.ids)):
                 if collecting < steps:
                     world.apply([cmds[i] for i in world.ids])
-                    world.advance()
                 node.put(keys.env_done, m.encode(m.EnvDone(step=collecting, t=world.step_time(collecting),
                                                            commands=len(cmds))))
                 next_step, collecting = collecting + 1, None

@@ -4,7 +4,9 @@ One `World` is the single owner of the truth in a run. Each step k (time t_k = t
   1. `observe(k)`  -> the ground truth of step k and every robot's own sensors (Assumption 1);
   2. `apply(cmds)` -> integrates the kinematics (2) with the body-frame commands tau of step k, in robot order;
   3. `advance()`   -> moves the flow and the concentration (1) on by dt.
-The in-process reference (`plume-sim`) and the field server (`plume-env`) call exactly these.
+The field does not depend on the robots, so 2 and 3 commute: the field server advances the field while the
+robots compute, plume-sim applies first; both give the same bits. The in-process reference (`plume-sim`) and
+the field server (`plume-env`) call exactly these.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ class World:
         self.dt = sc.clock.dt
         self.c = self.transport.initial()
         self.field_steps = 0  # field steps of dt taken since t = 0
+        self.robot_steps = 0  # robot steps applied since t_deploy
         n = sc.robots.count
         self.ids: list[int] = list(range(1, n + 1))
         self.x = deploy_positions(sc.robots.deploy, n)
@@ -82,8 +85,9 @@ class World:
 
     def observe(self, k: int) -> tuple[Truth, list[Sensors]]:
         """Ground truth and sensor readings of step k (robots in id order)."""
-        if k != self.field_steps - self.deploy_steps:
-            raise RuntimeError(f"world is at field step {self.field_steps}, cannot observe step {k}")
+        if k != self.robot_steps or k != self.field_steps - self.deploy_steps:
+            raise RuntimeError(f"world has robots at step {self.robot_steps} and the field at step "
+                               f"{self.field_steps - self.deploy_steps}: cannot observe step {k}")
         t = self.step_time(k)
         sample = self.sampler().sample(self.x) if self.ids else None
         truth = Truth(step=k, t=t, ids=list(self.ids), x=[(float(a), float(b)) for a, b in self.x],
@@ -121,6 +125,7 @@ class World:
                 tau[over] *= (self.v_max / speed[over])[:, None]
         self.x = self.x + self.dt * np.einsum("nij,nj->ni", rotation(self.theta), tau)
         self.theta = self.theta + self.dt * r
+        self.robot_steps += 1
 
     def advance(self) -> None:
         self.c = self.transport.step(self.c, self.flow.velocity(), self.dt)
