@@ -147,6 +147,8 @@ class Stats(_Msg):
     published: dict[str, int]
     received: dict[str, int]
     dropped: dict[str, int] = {}
+    cpu_ready_s: float = 0.0  # CPU seconds the process had used when it joined the run (imports, flow, ...)
+    cpu_s: float = 0.0        # CPU seconds at the end
 
 
 ALL = (Tick, EnvDone, Sensors, Command, NeighbourMsg, Topology, Stop, Truth, FieldSnapshot, Errors, Diagnostic, Stats)

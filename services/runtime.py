@@ -20,6 +20,11 @@ class Reporter:
         self.node, self.keys, self.source = node, keys, source
         self.dropped: Counter = Counter()
         self._t0 = time.monotonic()
+        self.cpu_ready = time.process_time()
+
+    def ready(self) -> None:
+        """The process has joined the run: what it used so far is start-up cost, not per-step cost."""
+        self.cpu_ready = time.process_time()
 
     def log(self, line: str) -> None:
         print(f"[{self.source} {time.monotonic() - self._t0:7.2f}s] {line}", file=sys.stderr, flush=True)
@@ -38,6 +43,6 @@ class Reporter:
     def publish_stats(self) -> Stats:
         c = self.node.counts
         st = Stats(source=self.source, published=dict(c.published), received=dict(c.received),
-                   dropped=dict(self.dropped))
+                   dropped=dict(self.dropped), cpu_ready_s=self.cpu_ready, cpu_s=time.process_time())
         self.node.put(self.keys.stats(self.source), encode(st))
         return st

@@ -70,6 +70,7 @@ def run(sc: Scenario, rid: int, params: BusParams, prefix: str = "plume") -> int
         for k in (keys.sensors(rid), keys.inbox(rid), keys.topology, keys.stop):
             node.subscribe(k)
         node.token(keys.alive("robot", rid))
+        rep.ready()
         box, k = Mailbox(), 0
         while True:
             try:

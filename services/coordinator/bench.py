@@ -26,8 +26,11 @@ def _robot_list(s: str) -> list[int]:
     return out
 
 
-def full_run_rate(n: int, steps: int, scenario: str, workdir: Path) -> tuple[float, float]:
-    """(steps per second, wall seconds) of the full co-simulation (recorder included) over `steps` steps."""
+def full_run_rate(n: int, steps: int, scenario: str, workdir: Path) -> tuple[float, float, dict[str, float]]:
+    """(steps per second, wall seconds, CPU ms per step by role) of the full co-simulation over `steps` steps.
+
+    CPU per step is what each process used after joining the run (its Stats), divided by the steps; the
+    router is this process (its CPU during the steps)."""
     from schemas import messages as m  # noqa: PLC0415
     from schemas.keys import Keys  # noqa: PLC0415
     from schemas.scenario import load, with_overrides  # noqa: PLC0415
@@ -45,6 +48,7 @@ def full_run_rate(n: int, steps: int, scenario: str, workdir: Path) -> tuple[flo
         node.subscribe(keys.stop)
         kids = start_children(sc, endpoint, keys.prefix, out, log)
         marks: dict[int, float] = {}
+        cpu0 = None
         try:
             while True:
                 key, data = node.inbox.get(timeout=300)
@@ -53,13 +57,31 @@ def full_run_rate(n: int, steps: int, scenario: str, workdir: Path) -> tuple[flo
                         raise RuntimeError(f"bench run with {n} robots failed; see {workdir}/bench-{n}.log")
                     break
                 marks[m.decoder(m.Tick).decode(data).step] = time.perf_counter()
+                if cpu0 is None:
+                    cpu0 = time.process_time()
+            router_cpu = time.process_time() - cpu0
         except queue.Empty:
             raise RuntimeError(f"bench run with {n} robots stalled") from None
         finally:
             stop_children(kids)
     first = min(10, steps // 4)
     rate = (steps - first) / (marks[steps] - marks[first])
-    return rate, time.monotonic() - t0
+    return rate, time.monotonic() - t0, cpu_per_step(out, keys, steps, router_cpu)
+
+
+def cpu_per_step(out: Path, keys, steps: int, router_cpu: float) -> dict[str, float]:
+    from recordings.mcap_io import read_recording  # noqa: PLC0415
+    from schemas import messages as m  # noqa: PLC0415
+
+    rec = read_recording(out)
+    per: dict[str, float] = {"router": router_cpu}
+    for t in rec.topics:
+        if t.startswith(keys.stats("")):
+            for _, data in rec.raw(t):
+                st = m.decoder(m.Stats).decode(data)
+                role = "robots" if st.source.startswith("robot-") else st.source
+                per[role] = per.get(role, 0.0) + st.cpu_s - st.cpu_ready_s
+    return {k: 1e3 * v / steps for k, v in per.items()}
 
 
 def bare_barrier_rate(n: int, ticks: int) -> float:
@@ -77,13 +99,15 @@ def bus(a: argparse.Namespace) -> int:
 
     dt = load(a.scenario).clock.dt
     print(f"plume-bench bus: scenario {a.scenario}, {a.steps} steps per run, dt = {dt:g} s")
-    print(f"{'robots':>6} {'steps/s':>9} {'RTF':>6} {'barrier ticks/s':>16} {'step/barrier':>13} {'wall s':>7}")
+    print(f"{'robots':>6} {'steps/s':>9} {'RTF':>6} {'barrier ticks/s':>16} {'step/barrier':>13} {'wall s':>7}"
+          "   CPU ms per step: env, robots (all), coordinator, router")
     with tempfile.TemporaryDirectory(prefix="plume-bench-") as tmp:
         for n in a.robots:
             barrier = bare_barrier_rate(n, a.steps)
-            rate, wall = full_run_rate(n, a.steps, a.scenario, Path(tmp))
-            print(f"{n:>6} {rate:>9.1f} {rate * dt:>6.2f} {barrier:>16.1f} {barrier / rate:>13.2f} {wall:>7.1f}",
-                  flush=True)
+            rate, wall, cpu = full_run_rate(n, a.steps, a.scenario, Path(tmp))
+            where = ", ".join(f"{cpu.get(k, 0.0):.2f}" for k in ("env", "robots", "coordinator", "router"))
+            print(f"{n:>6} {rate:>9.1f} {rate * dt:>6.2f} {barrier:>16.1f} {barrier / rate:>13.2f} {wall:>7.1f}"
+                  f"   {where}", flush=True)
     return 0
 
 

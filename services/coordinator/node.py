@@ -70,6 +70,7 @@ class Clock:
         if missing:
             return Outcome(False, 0, f"participants did not join within {startup_timeout:.0f} s: {missing}")
         self.rep.log(f"all {len(self.want)} participants joined; running {self.sc.clock.steps} steps")
+        self.rep.ready()
         for k in range(self.sc.clock.steps + 1):
             self.node.put(self.keys.tick, m.encode(m.Tick(step=k, t=self.t(k))))
             failure = self.wait_step(k)

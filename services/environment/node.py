@@ -33,6 +33,7 @@ def run(sc: Scenario, params: BusParams, prefix: str = "plume", world: World | N
         status = {"step": None, "missing": []}
         node.serve(keys.env_status, lambda: msgspec.json.encode(status))
         node.token(keys.alive("env"))
+        rep.ready()
         rep.log(f"ready: {len(world.ids)} robots, {steps} steps, grid {world.grid.nx}x{world.grid.ny}")
         next_step, collecting, cmds = 0, None, {}
         while True:
