@@ -189,6 +189,8 @@ def to_dict(a: Analysis) -> dict:
                       "steps_lost": a.steps_lost},
         "front_reached_at": a.t_front,
         "final_front": a.front,
+        "reformed_after_loss": None if (h := reformed_after_loss(a)) is None
+        else {"lost_at": h[0], "within_5_percent_from": h[1]},
         "window": "from the first time the tracking error fell below 5 % of c0"
                   if a.t_front is not None else "whole run (the tracking error never fell below 5 % of c0)",
         "tracking_error": _index_json(a.t, a.tracking, a.track),
@@ -246,6 +248,16 @@ def table(a: Analysis) -> str:
     return "\n".join(lines)
 
 
+def reformed_after_loss(a: Analysis) -> tuple[float, float | None] | None:
+    """(time of the last robot loss, time from which the formation error stays below 5 % after it), if any."""
+    losses = [d.t for d in a.diagnostics if d.event == "robot lost"]
+    if not losses or a.formation is None or a.spacing is None:
+        return None
+    after = a.t >= losses[-1]
+    rel = metrics.relative(a.formation[after], a.spacing[after])
+    return losses[-1], metrics.settling_time(a.t[after], rel)
+
+
 def end_lines(a: Analysis) -> list[str]:
     """The state at the last step, relative to the scales the paper's claims are about."""
     c0 = float(a.c0[-1])
@@ -253,10 +265,16 @@ def end_lines(a: Analysis) -> list[str]:
     if a.formation is not None and a.spacing is not None and math.isfinite(a.formation[-1]):
         out[0] += (f", formation error {100 * a.formation[-1] / a.spacing[-1]:.3g} % of the mean spacing"
                    f" ({a.spacing[-1]:.3g} m)")
+    if (heal := reformed_after_loss(a)) is not None:
+        t_lost, t_ok = heal
+        out.append(f"            after the robot lost at t = {t_lost:.2f} s the formation is within 5 % of even"
+                   " spacing " + (f"again from t = {t_ok:.2f} s ({t_ok - t_lost:.2f} s later)" if t_ok is not None
+                      else "not again by the end"))
     if a.front is not None:
         f = a.front
-        out.append(f"            front c = c0 {f['front_length']:.3g} m long ({'closed' if f['front_closed'] else 'open'}),"
-                   f" the chain spans {100 * f['coverage']:.3g} % of it; boundary robots {f['boundary_gap']:.3g} m apart")
+        shape = "closed" if f["front_closed"] else "open"
+        out.append(f"            front c = c0 {f['front_length']:.3g} m long ({shape}), the chain spans"
+                   f" {100 * f['coverage']:.3g} % of it; boundary robots {f['boundary_gap']:.3g} m apart")
     return out
 
 

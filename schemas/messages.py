@@ -43,6 +43,7 @@ class Sensors(_Msg):
     grad_c: Vec            # gradient of c at x_r
     laplacian_c: float     # Laplacian of c at x_r
     v: Vec                 # flow velocity v_r
+    epoch: int = 0         # the chain (Topology epoch) the environment is running this step with
 
 
 class Command(_Msg):
@@ -74,11 +75,17 @@ class NeighbourMsg(_Msg):
 
 
 class Topology(_Msg):
-    """Coordinator -> robots: the chain from step `step` on (initially, and after a robot is lost)."""
+    """Coordinator -> robots, environment: the chain from step `step` on, after a robot is lost.
+
+    The initial chain (1..n) needs no message; each change increments `epoch`, and the environment stamps
+    every Sensors message with the epoch it runs, so a robot never computes a step with an outdated chain.
+    """
 
     step: int
     t: float
     ids: list[int]         # robots still running, in chain order; ids[0] and ids[-1] are the boundary robots
+    epoch: int
+    lost: list[int] = []   # the robots this change removes
 
 
 class Stop(_Msg):

@@ -148,6 +148,7 @@ class Clock(_Conf):
     t_deploy: NonNegative = 0.0
     t_end: Positive = 12.0
     deadline: Positive = 5.0  # seconds of wall time a step may take before the coordinator names the late
+    grace: Positive = 3.0     # further seconds before a silent robot is treated as lost
     field_every: Positive = 0.25  # simulated seconds between recorded field snapshots
 
     def __post_init__(self) -> None:
@@ -219,10 +220,31 @@ def load(name_or_path: str | Path) -> Scenario:
     return _decode(data, str(p))
 
 
+def parse_setting(text: str) -> tuple[str, object]:
+    """'robots.control.k5=5' -> ('robots.control.k5', 5); the value is read as TOML (a number, a string, ...)."""
+    path, eq, value = text.partition("=")
+    if not eq or not path.strip():
+        raise ScenarioError(f"--set {text!r}: expected FIELD=VALUE, e.g. robots.control.k5=5")
+    try:
+        parsed = msgspec.toml.decode(f"v = {value.strip()}".encode())["v"]
+    except msgspec.DecodeError:
+        parsed = value.strip()
+    return path.strip(), parsed
+
+
 def with_overrides(sc: Scenario, *, robots: int | None = None, law: str | None = None,
-                   seed: int | None = None, t_end: float | None = None) -> Scenario:
-    """Apply command-line overrides, re-validating the result."""
+                   seed: int | None = None, t_end: float | None = None,
+                   settings: dict[str, object] | None = None) -> Scenario:
+    """Apply command-line overrides (named ones, then dotted FIELD=VALUE settings), re-validating the result."""
     raw = msgspec.to_builtins(sc)
+    for path, value in (settings or {}).items():
+        node = raw
+        *parents, leaf = path.split(".")
+        for part in parents:
+            node = node.setdefault(part, {}) if isinstance(node, dict) else None
+            if not isinstance(node, dict):
+                raise ScenarioError(f"--set {path}: {part} is not a section")
+        node[leaf] = value
     if robots is not None:
         raw["robots"]["count"] = robots
     if law is not None:

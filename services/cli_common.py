@@ -66,10 +66,14 @@ def add_scenario_args(p: argparse.ArgumentParser, required: bool = False, robots
     g.add_argument("--seed", type=int, default=None, help="seed of the sensor noise (overrides the scenario)")
     g.add_argument("--duration", type=positive_float, default=None, metavar="D",
                    help="simulated seconds the robots run, from their deployment (t_end = t_deploy + D)")
+    g.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="settings",
+                   help="any scenario field, e.g. --set robots.control.k5=5 --set clock.deadline=1 (repeatable)")
 
 
 def scenario_from_args(a: argparse.Namespace, name: str | None = None) -> scn.Scenario:
     sc = scn.load(name if name is not None else a.scenario)
+    settings = dict(scn.parse_setting(x) for x in getattr(a, "settings", []))
+    sc = scn.with_overrides(sc, settings=settings)  # --set first, so that the named flags win
     t_end = None if a.duration is None else sc.clock.t_deploy + a.duration
     return scn.with_overrides(sc, robots=getattr(a, "robots", None), law=a.law, seed=a.seed, t_end=t_end)
 

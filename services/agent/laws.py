@@ -146,15 +146,23 @@ def k4_follower(x_hat_prev: np.ndarray, a_grad_c_prev: np.ndarray, x_hat_i: np.n
 
     ``paper``:   ``k5 (x_hat_{i-1}^T A grad_c_{i-1} + x_hat_{i+1}^T A grad_c_{i+1} - 2 x_hat_i^T A grad_c_i)
     / |A grad_c_i|`` as printed. It projects absolute positions, so it depends on where the origin is.
-    ``default``: ``k5 ((x_hat_{i-1} - x_hat_i) + (x_hat_{i+1} - x_hat_i))^T t_i``, t_i = A grad_c_i / |A grad_c_i|:
-    the neighbours' relative displacements on the robot's own tangent, a discrete Laplacian along the
-    front that spreads the chain evenly and does not see the origin (`a_grad_c_*` are then unused).
+    ``default``: ``k5 (sgn(d_prev^T t_i) |d_prev| + sgn(d_next^T t_i) |d_next|)``, d = x_hat_neighbour - x_hat_i,
+    t_i = A grad_c_i / |A grad_c_i|: the robot moves along its tangent towards the farther neighbour, by the
+    difference of the two distances. It does not see the origin (`a_grad_c_*` are then unused), and on a
+    straight front it equals the neighbours' relative displacements projected on the tangent,
+    ``k5 (d_prev + d_next)^T t_i``. On a curved front the projection shortens a chord by its angle to the
+    tangent, which leaves neighbour distances unequal by about L^3 (kappa_1^2 - kappa_2^2) / 8 where the
+    curvature kappa changes (L the spacing: 0.6 m for 10 robots here); the distances themselves settle
+    where the paper's formation error is zero.
     """
     if law == "paper":
         a_i = A @ grad_c
         s = x_hat_prev @ a_grad_c_prev + x_hat_next @ a_grad_c_next - 2.0 * (x_hat_i @ a_i)
         return k5 * float(s) / math.hypot(a_i[0], a_i[1])
-    return k5 * float(((x_hat_prev - x_hat_i) + (x_hat_next - x_hat_i)) @ tangent(grad_c))
+    t = tangent(grad_c)
+    d_prev, d_next = x_hat_prev - x_hat_i, x_hat_next - x_hat_i
+    return k5 * (math.copysign(math.hypot(*d_prev), float(d_prev @ t))
+                 + math.copysign(math.hypot(*d_next), float(d_next @ t)))
 
 
 def rotation(theta: float) -> np.ndarray:

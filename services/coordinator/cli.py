@@ -20,6 +20,8 @@ def coordinator_main(argv: list[str] | None = None) -> int:
     p.add_argument("--startup-timeout", type=positive_float, default=120.0, metavar="S",
                    help="seconds to wait for all participants to join (default 120)")
     p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
+    p.add_argument("--on-robot-loss", choices=["heal", "abort"], default="heal",
+                   help="heal: the chain closes over a lost robot (default); abort: the run stops")
     add_bus_args(p)
     a = p.parse_args(argv)
 
@@ -33,6 +35,7 @@ def coordinator_main(argv: list[str] | None = None) -> int:
             sc = scenario_from_args(a)
         else:
             raise UsageError("give --scenario NAME|FILE (or --scenario-json FILE)")
-        return node.run(sc, BusParams.from_args(a), a.prefix, a.startup_timeout, recorder=not a.no_recorder)
+        return node.run(sc, BusParams.from_args(a), a.prefix, a.startup_timeout, recorder=not a.no_recorder,
+                        on_robot_loss=a.on_robot_loss)
 
     return guarded(body)

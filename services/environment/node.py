@@ -20,6 +20,7 @@ from services.environment.world import World
 from services.runtime import Reporter
 
 WAIT_LOG_S = 2.0
+COORDINATOR_LOST = "@coordinator-lost"
 
 
 def run(sc: Scenario, params: BusParams, prefix: str = "plume", world: World | None = None) -> int:
@@ -30,6 +31,8 @@ def run(sc: Scenario, params: BusParams, prefix: str = "plume", world: World | N
         rep = Reporter(node, keys, "env")
         for k in (keys.tick, keys.stop, keys.topology, keys.all_cmds):
             node.subscribe(k)
+        node.watch_liveliness(keys.alive("coordinator"),
+                              lambda _k, alive: None if alive else node.inbox.put((COORDINATOR_LOST, b"")))
         status = {"step": None, "missing": []}
         node.serve(keys.env_status, lambda: msgspec.json.encode(status))
         node.token(keys.alive("env"))
@@ -44,8 +47,8 @@ def run(sc: Scenario, params: BusParams, prefix: str = "plume", world: World | N
                     missing = sorted(set(world.ids) - set(cmds))
                     rep.log(f"step {collecting}: waiting for the commands of robots {missing}")
                 continue
-            if key == PARENT_GONE:
-                rep.log("plume-up is gone: stopping")
+            if key in (PARENT_GONE, COORDINATOR_LOST):
+                rep.log(("plume-up" if key == PARENT_GONE else "the coordinator") + " is gone: stopping")
                 break
             msg, why = decode(keys, key, data)
             t_now = world.step_time(next_step)
@@ -56,10 +59,13 @@ def run(sc: Scenario, params: BusParams, prefix: str = "plume", world: World | N
                 rep.log(f"stop at step {msg.step}: {msg.reason}")
                 break
             if isinstance(msg, m.Topology):
+                if msg.epoch <= world.epoch:
+                    continue
+                world.epoch = msg.epoch
                 for rid in [i for i in world.ids if i not in msg.ids]:
                     world.remove(rid)
                     cmds.pop(rid, None)
-                    rep.diag(msg.step, msg.t, "warning", "robot removed", f"robot {rid} left the world")
+                    rep.log(f"robot {rid} left the world (chain epoch {msg.epoch})")
             elif isinstance(msg, m.Tick):
                 if msg.step != next_step or collecting is not None:
                     rep.reject(next_step, t_now, key, f"tick {msg.step} while at step {next_step}")

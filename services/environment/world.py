@@ -56,6 +56,7 @@ class World:
         self.c = self.transport.initial()
         self.field_steps = 0  # field steps of dt taken since t = 0
         self.robot_steps = 0  # robot steps applied since t_deploy
+        self.epoch = 0        # the chain (Topology epoch) the robots run with; it is stamped on every Sensors
         n = sc.robots.count
         self.ids: list[int] = list(range(1, n + 1))
         self.x = deploy_positions(sc.robots.deploy, n)
@@ -107,7 +108,7 @@ class World:
                                theta=float(self.theta[j]), c=float(s.c[0]),
                                grad_c=(float(s.grad_c[0, 0]), float(s.grad_c[0, 1])),
                                laplacian_c=float(s.laplacian_c[0]),
-                               v=(float(s.v[0, 0]), float(s.v[0, 1]))))
+                               v=(float(s.v[0, 0]), float(s.v[0, 1])), epoch=self.epoch))
         return out
 
     def apply(self, cmds: Sequence[Command]) -> None:

@@ -105,7 +105,7 @@ def test_printed_19c_equals_default_on_a_straight_front_only():
     k5 = 5.0
     g = np.array([0.0, -0.3])  # straight front: the same gradient at every robot
     a = laws.A @ g
-    xs = [np.array([0.0, 1.0]), np.array([1.5, 1.1]), np.array([2.0, 0.9])]
+    xs = [np.array([0.0, 1.0]), np.array([1.5, 1.0]), np.array([2.0, 1.0])]  # on the front, unevenly
     for shift in (np.zeros(2), np.array([50.0, 50.0])):
         p, i, q = (x + shift for x in xs)
         paper = laws.k4_follower(p, a, i, g, q, a, k5, law="paper")

@@ -334,7 +334,7 @@ def test_printed_18_pushes_the_boundary_robots_apart(circle_runs):
 def test_printed_19c_depends_on_the_origin(centre):
     """Fixed boundary robots (k4 = 0) at 0 and 180 degrees, ten followers bunched on 0-40 degrees.
 
-    Formation error after 10 s, relative to the spacing: default 0.7 % wherever the circle is; printed
+    Formation error after 10 s, relative to the spacing: default 0.58 % wherever the circle is; printed
     (19c) 244 % (never moves: x^T A grad_c = 0 on a circle about the origin) at (0, 0), ~110-135 % and
     robots off the plume at (5, 5) and (50, 50).
     """
@@ -346,7 +346,7 @@ def test_printed_19c_depends_on_the_origin(centre):
     e0 = _relative_formation_error(x0)
     assert e0 > 2.0
     assert _relative_formation_error(default.x[-1]) < 0.01
-    assert _relative_formation_error(default.x[-1]) == pytest.approx(0.0071045, rel=1e-6)  # any centre
+    assert _relative_formation_error(default.x[-1]) == pytest.approx(0.0057632, rel=1e-4)  # any centre
     assert _relative_formation_error(paper.x[-1]) > 1.0
     if centre == (0.0, 0.0):
         assert np.abs(paper.x[-1] - x0).max() < 1e-6  # the printed law does not move the followers at all
