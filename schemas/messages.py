@@ -145,6 +145,7 @@ class Diagnostic(_Msg):
     level: str             # "info" | "warning" | "error"
     event: str
     detail: str = ""
+    wall: float = 0.0      # when it happened in real time (Unix seconds), to measure how fast faults are noticed
 
 
 class Stats(_Msg):

@@ -177,6 +177,14 @@ class Scenario(_Conf):
                 raise ValueError(f"plume.sources[{i}] = {list(s)} lies outside the domain")
         if self.plume.puff is not None and not self.domain.contains(self.plume.puff.center):
             raise ValueError("plume.puff.center lies outside the domain")
+        if self.robots.count > 0:
+            tops = [self.plume.source_c] if self.plume.sources else []
+            if self.plume.puff is not None:
+                tops.append(self.plume.puff.amplitude)
+            top = max(tops, default=0.0)
+            if not 0.0 < self.robots.control.c0 < top:
+                raise ValueError(f"robots.control.c0 = {self.robots.control.c0:g} is outside the field's range "
+                                 f"(0, {top:g}): no front c = c0 exists")
         for name in ("x", "y"):
             lo, hi = getattr(self.domain, name)
             if not (math.isfinite(lo) and math.isfinite(hi)):

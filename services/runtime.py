@@ -32,7 +32,7 @@ class Reporter:
     def diag(self, step: int, t: float, level: str, event: str, detail: str = "") -> None:
         self.log(f"{level}: {event}{': ' + detail if detail else ''} (step {step}, t = {t:.2f} s)")
         self.node.put(self.keys.diagnostics, encode(Diagnostic(step=step, t=t, source=self.source, level=level,
-                                                               event=event, detail=detail)))
+                                                               event=event, detail=detail, wall=time.time())))
 
     def reject(self, step: int, t: float, key: str, reason: str) -> None:
         """A message that must not change the run: drop it, count it, say so (a few times per key)."""

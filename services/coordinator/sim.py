@@ -19,6 +19,7 @@ import msgspec
 
 from recordings.mcap_io import RecordingWriter
 from recordings.meta import run_metadata
+from recordings.views import ViewBuilder
 from schemas import messages as m
 from schemas.keys import Keys
 from schemas.scenario import Scenario
@@ -55,6 +56,7 @@ def run(sc: Scenario, out: Path, command: list[str] | None = None, progress: boo
         a.set_topology(world.ids, 0)
     steps = sc.clock.steps
     out.parent.mkdir(parents=True, exist_ok=True)
+    views = ViewBuilder.for_scenario(sc, keys)  # the Foxglove views, as the recorder writes them
     with RecordingWriter(out) as w:
         for name, rec in run_metadata(sc, "plume-sim", command).items():
             w.add_metadata(name, rec)
@@ -62,6 +64,8 @@ def run(sc: Scenario, out: Path, command: list[str] | None = None, progress: boo
         def put(key: str, kind: type, msg: msgspec.Struct) -> msgspec.Struct:
             data, back = _through_bus(kind, msg)
             w.add(key, kind, data, round(msg.t * 1e9))
+            for v in views.feed(back):
+                w.add_raw(*v)
             return back
 
         inbox: dict[int, dict[int, m.NeighbourMsg]] = {i: {} for i in world.ids}
@@ -86,6 +90,8 @@ def run(sc: Scenario, out: Path, command: list[str] | None = None, progress: boo
             inbox = nxt
             if progress and k % 100 == 0:
                 print(f"\rt = {world.step_time(k):6.2f} s  step {k}/{steps}", end="", file=sys.stderr, flush=True)
+        for v in views.finish():
+            w.add_raw(*v)
         if progress:
             print(file=sys.stderr)
         n = sum(w.counts.values())
