@@ -41,6 +41,8 @@ from services.cli_common import UsageError
 from services.runtime import Reporter
 
 STATS_WAIT_S = 10.0
+COORDINATOR_LOST = "@coordinator-lost"
+LOST_WAIT_S = 2.0  # after the coordinator is lost: how long the others' stats may take to arrive
 CHUNK_SIZE = 256 * 1024               # bytes of messages (before compression) per chunk
 FLUSH_EVERY_S = 0.5                   # wall time: the chunk in progress is closed and written at least this often
 QUEUE_BYTES = 64 * 1024 * 1024        # payload bytes waiting to be written, at most (half a minute of a 30-robot run)
@@ -189,6 +191,8 @@ def run(sc: Scenario, out: Path, params: BusParams, prefix: str = "plume", comma
             rep = Reporter(node, keys, "recorder")
             rec.log = rep.log
             node.subscribe(keys.everything, to=inbox)  # type: ignore[arg-type]  (queue-like: put is all it needs)
+            node.watch_liveliness(keys.alive("coordinator"),
+                                  lambda _k, alive: None if alive else node.inbox.put((COORDINATOR_LOST, b"")))
             node.token(keys.alive("recorder"))
             rep.log(f"recording to {out}" + (f"; Foxglove live view on {live.url}" if live else ""))
             code = _record(node, keys, rec, inbox, rep, expected, str(out))
@@ -222,8 +226,12 @@ def _record(node: Node, keys: Keys, rec: Recorder, inbox: Inbox, rep: Reporter, 
                 rep.log(f"no stats from {sorted(expected - got_stats)} within {STATS_WAIT_S:g} s of the stop")
                 return 0
             timeout = min(timeout, left)
-        if _parent_gone(node):
+        event = _control_event(node)
+        if event == PARENT_GONE:
             return 0
+        if event == COORDINATOR_LOST and stopped_at is None:
+            rep.log("the coordinator is gone: finishing the recording")
+            stopped_at = time.monotonic() - STATS_WAIT_S + LOST_WAIT_S
         try:
             key, data = inbox.get(timeout=timeout)
         except queue.Empty:
@@ -243,6 +251,8 @@ def _record(node: Node, keys: Keys, rec: Recorder, inbox: Inbox, rep: Reporter, 
                      f"{inbox.messages} messages ({inbox.bytes >> 10} KiB) wait for the disk, over half the bound "
                      f"({inbox.max_bytes >> 20} MiB / {inbox.max_messages} messages); when full, the run stops")
         behind = inbox.fill > 0.25 if behind else inbox.fill > 0.5
+        if isinstance(msg, m.Topology):
+            expected -= {f"robot-{i}" for i in msg.lost}  # a lost robot sends no stats
         if isinstance(msg, m.Stop):
             stopped_at = time.monotonic()
         elif isinstance(msg, m.Stats):
@@ -251,12 +261,15 @@ def _record(node: Node, keys: Keys, rec: Recorder, inbox: Inbox, rep: Reporter, 
                 return 0
 
 
-def _parent_gone(node: Node) -> bool:
-    """The plume-up that started us has died (services.bus posts PARENT_GONE on the node's own inbox)."""
+def _control_event(node: Node) -> str | None:
+    """PARENT_GONE (the plume-up that started us died) or COORDINATOR_LOST, posted on the node's own inbox."""
+    event = None
     while not node.inbox.empty():
-        if node.inbox.get_nowait()[0] == PARENT_GONE:
-            return True
-    return False
+        key = node.inbox.get_nowait()[0]
+        if key == PARENT_GONE:
+            return key
+        event = key if key == COORDINATOR_LOST else event
+    return event
 
 
 def _fail(node: Node, keys: Keys, rep: Reporter, rec: Recorder, reason: str) -> int:

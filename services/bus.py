@@ -1,6 +1,7 @@
 """The one module that speaks Zenoh: sessions, counted blocking publishers, queued subscribers.
 
-Every program takes the zenoh examples' flags: `--connect ENDPOINT`, `--listen ENDPOINT`, `--config FILE`.
+Every program takes the zenoh examples' flags: `--connect ENDPOINT`, `--listen ENDPOINT`, `--config FILE`
+(plume-up hands each process a file with its own credentials and the TLS CA: `services.acl`).
 Multicast scouting is always off: a run never depends on anything outside the endpoints it is given.
 Callbacks only put (key, bytes) on a queue; decoding and all work happen on the process's own thread.
 """
@@ -8,11 +9,13 @@ Callbacks only put (key, bytes) on a queue; decoding and all work happen on the 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import queue
 import re
 import socket
+import sys
 import threading
 import time
 from collections import Counter
@@ -22,6 +25,7 @@ from pathlib import Path
 
 import zenoh
 
+from services.acl import INSECURE_WARNING
 from services.cli_common import BusError
 
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/(\[[0-9a-fA-F:]+\]|[A-Za-z0-9_.\-]+):(\d{1,5})(#.*)?$")
@@ -44,6 +48,8 @@ def add_bus_args(p: argparse.ArgumentParser, default_connect: str | None = "tcp/
     g.add_argument("--config", "-c", type=Path, default=None, metavar="FILE",
                    help="a zenoh JSON5 configuration file; the flags above override it")
     g.add_argument("--prefix", default="plume", help="key-expression prefix of the run (default plume)")
+    g.add_argument("--insecure", action="store_true",
+                   help="this run has no access control (plume-up --insecure passes it on): say so on stderr")
     p.set_defaults(_default_connect=default_connect)
 
 
@@ -54,11 +60,13 @@ class BusParams:
     listen: tuple[str, ...] = ()
     config_file: Path | None = None
     extra: tuple[tuple[str, str], ...] = ()  # (json5 path, json5 value), e.g. access control
+    insecure: bool = False  # the run has no access control: only a warning (credentials come with config_file)
 
     @classmethod
     def from_args(cls, a: argparse.Namespace, mode: str = "client") -> BusParams:
         connect = a.connect if a.connect else ([a._default_connect] if a._default_connect else [])
-        return cls(mode=mode, connect=tuple(connect), listen=tuple(a.listen or ()), config_file=a.config)
+        return cls(mode=mode, connect=tuple(connect), listen=tuple(a.listen or ()), config_file=a.config,
+                   insecure=getattr(a, "insecure", False))
 
     def to_cli(self) -> list[str]:
         out: list[str] = []
@@ -68,7 +76,7 @@ class BusParams:
             out += ["--listen", e]
         if self.config_file:
             out += ["--config", str(self.config_file)]
-        return out
+        return [*out, "--insecure"] if self.insecure else out
 
 
 def make_config(p: BusParams) -> zenoh.Config:
@@ -141,6 +149,11 @@ def _watch_parent(inbox: queue.Queue, pid: int) -> None:
             return
 
 
+@functools.cache  # once per process, however many sessions it opens
+def _warn_insecure() -> None:
+    print(INSECURE_WARNING, file=sys.stderr, flush=True)
+
+
 class Node:
     """One process's session. Use as a context manager so the session is always closed."""
 
@@ -149,7 +162,10 @@ class Node:
             self.session = zenoh.open(make_config(params))
         except Exception as e:
             where = ", ".join(params.connect or params.listen) or "default endpoints"
-            raise BusError(f"cannot open a zenoh session ({params.mode}, {where}): {e}") from None
+            hint = "" if params.mode == "router" else " (is the router up, and does it accept these credentials?)"
+            raise BusError(f"cannot open a zenoh session ({params.mode}, {where}): {e}{hint}") from None
+        if params.insecure:
+            _warn_insecure()
         self.counts = Counts()
         self.inbox: queue.Queue = queue.Queue()
         self._pubs: dict[str, Publisher] = {}
@@ -224,5 +240,8 @@ class Node:
 
 
 def open_router(listen: list[str], extra: tuple[tuple[str, str], ...] = ()) -> Node:
-    """The embedded router: a session in router mode that listens on `listen`."""
+    """The embedded router: a session in router mode that listens on `listen`; `extra` may hold access control
+    (`services.acl.Access.router`). With RUST_LOG set (e.g. zenoh::net::routing::interceptor=trace), zenoh logs
+    to stdout: that is where the router names each access it denies (user, message kind, key)."""
+    zenoh.try_init_log_from_env()
     return Node(BusParams(mode="router", listen=tuple(listen), extra=extra))

@@ -2,6 +2,7 @@
 
   plume-bench field                      one field step, ours vs py-pde on the same grid, as a ratio
   plume-bench bus --robots 10,30,100     full co-simulation steps/s vs a bare barrier at each N
+  plume-bench bus --robots 10,30 --acl   ... and the same run again with access control, side by side
 """
 
 from __future__ import annotations
@@ -26,14 +27,16 @@ def _robot_list(s: str) -> list[int]:
     return out
 
 
-def full_run_rate(n: int, steps: int, scenario: str, workdir: Path) -> tuple[float, float, dict[str, float]]:
+def full_run_rate(n: int, steps: int, scenario: str, workdir: Path,
+                  secure: bool = False) -> tuple[float, float, dict[str, float]]:
     """(steps per second, wall seconds, CPU ms per step by role) of the full co-simulation over `steps` steps.
 
     CPU per step is what each process used after joining the run (its Stats), divided by the steps; the
-    router is this process (its CPU during the steps)."""
+    router is this process (its CPU during the steps). `secure`: with plume-up's credentials and access control."""
     from schemas import messages as m  # noqa: PLC0415
     from schemas.keys import Keys  # noqa: PLC0415
     from schemas.scenario import load, with_overrides  # noqa: PLC0415
+    from services import acl  # noqa: PLC0415
     from services.bus import free_port, open_router  # noqa: PLC0415
     from services.coordinator.up import start_children, stop_children  # noqa: PLC0415
 
@@ -41,9 +44,10 @@ def full_run_rate(n: int, steps: int, scenario: str, workdir: Path) -> tuple[flo
     sc = with_overrides(base, robots=n, t_end=base.clock.t_deploy + steps * base.clock.dt)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys(f"bench{n}")
-    out = workdir / f"bench-{n}.mcap"
+    out = workdir / f"bench-{n}{'-acl' if secure else ''}.mcap"
     t0 = time.monotonic()
-    with open_router([endpoint]) as node, open(workdir / f"bench-{n}.log", "ab") as log:
+    with (acl.run_access(acl.credentials_dir(out), keys.prefix, list(range(1, n + 1)), secure=secure) as access,
+          open_router([endpoint], access.router) as node, open(out.with_suffix(".log"), "ab") as log):
         node.subscribe(keys.tick)
         node.subscribe(keys.stop)
         kids = start_children(sc, endpoint, keys.prefix, out, log)
@@ -54,7 +58,7 @@ def full_run_rate(n: int, steps: int, scenario: str, workdir: Path) -> tuple[flo
                 key, data = node.inbox.get(timeout=300)
                 if key == keys.stop:
                     if not m.decoder(m.Stop).decode(data).ok:
-                        raise RuntimeError(f"bench run with {n} robots failed; see {workdir}/bench-{n}.log")
+                        raise RuntimeError(f"bench run with {n} robots failed; see {out.with_suffix('.log')}")
                     break
                 marks[m.decoder(m.Tick).decode(data).step] = time.perf_counter()
                 if cpu0 is None:
@@ -99,16 +103,34 @@ def bus(a: argparse.Namespace) -> int:
 
     dt = load(a.scenario).clock.dt
     print(f"plume-bench bus: scenario {a.scenario}, {a.steps} steps per run, dt = {dt:g} s")
+    acl_head = (f" | {'median steps/s: plain':>21} {'ACL':>6} {'ACL/plain':>9} | router CPU ms/step: plain, ACL"
+                if a.acl else "")
     print(f"{'robots':>6} {'steps/s':>9} {'RTF':>6} {'barrier ticks/s':>16} {'step/barrier':>13} {'wall s':>7}"
-          "   CPU ms per step: env, robots (all), coordinator, router")
+          f"   CPU ms per step: env, robots (all), coordinator, router{acl_head}")
     with tempfile.TemporaryDirectory(prefix="plume-bench-") as tmp:
         for n in a.robots:
             barrier = bare_barrier_rate(n, a.steps)
             rate, wall, cpu = full_run_rate(n, a.steps, a.scenario, Path(tmp))
             where = ", ".join(f"{cpu.get(k, 0.0):.2f}" for k in ("env", "robots", "coordinator", "router"))
+            with_acl = acl_columns(n, a, Path(tmp), (rate, wall, cpu)) if a.acl else ""
             print(f"{n:>6} {rate:>9.1f} {rate * dt:>6.2f} {barrier:>16.1f} {barrier / rate:>13.2f} {wall:>7.1f}"
-                  f"   {where}", flush=True)
+                  f"   {where}{with_acl}", flush=True)
     return 0
+
+
+def acl_columns(n: int, a: argparse.Namespace, workdir: Path, first: tuple) -> str:
+    """The same run with plume-up's credentials and access control (services.acl), `a.pairs` times, interleaved
+    with plain runs (the first is `first`) so that drift on a shared machine hits both alike; medians."""
+    import statistics  # noqa: PLC0415
+
+    plain, secure = [first], []
+    for i in range(a.pairs):
+        secure.append(full_run_rate(n, a.steps, a.scenario, workdir, secure=True))
+        if i + 1 < a.pairs:
+            plain.append(full_run_rate(n, a.steps, a.scenario, workdir))
+    rp, ra = (statistics.median(r[0] for r in runs) for runs in (plain, secure))
+    cp, ca = (statistics.median(r[2].get("router", 0.0) for r in runs) for runs in (plain, secure))
+    return f" | {rp:>21.1f} {ra:>6.1f} {ra / rp:>9.2f} | {cp:.2f}, {ca:.2f}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,6 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--robots", type=_robot_list, default=[10, 30, 100], help="comma-separated N (default 10,30,100)")
     b.add_argument("--steps", type=positive_int, default=200, help="steps per run (default 200)")
     b.add_argument("--scenario", default="paper-multi")
+    b.add_argument("--acl", action="store_true",
+                   help="also run each N with access control (plume-up's default) and show both rates")
+    b.add_argument("--pairs", type=positive_int, default=3, help="with --acl: plain/ACL run pairs per N (default 3)")
     args = sys.argv[1:] if argv is None else argv
     if args[:1] == ["field"]:
         from services.environment.bench_field import main as field  # noqa: PLC0415

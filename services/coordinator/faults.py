@@ -9,6 +9,7 @@ ACTION:TARGET@t=T[,for=D]
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import signal
@@ -76,7 +77,7 @@ class Injector:
                 os.kill(pid, sig)
             except ProcessLookupError:
                 continue
-            self.log.append(f"t = {t:.2f} s: {f.action} {f.target} (pid {pid})")
+            self.log.append(f"t = {t:.2f} s: {f.action} {f.target} (pid {pid}, wall {time.time():.3f})")
             if f.duration:
                 self._resume.append((time.monotonic() + f.duration, pid, f.target))
         self.poll()
@@ -85,17 +86,13 @@ class Injector:
         now = time.monotonic()
         for item in [r for r in self._resume if r[0] <= now]:
             self._resume.remove(item)
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.kill(item[1], signal.SIGCONT)
                 self.log.append(f"resumed {item[2]}")
-            except ProcessLookupError:
-                pass
 
     def resume_all(self) -> None:
         """Never leave a process frozen (it could not exit)."""
         for _, pid, _ in self._resume:
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGCONT)
-            except ProcessLookupError:
-                pass
         self._resume.clear()

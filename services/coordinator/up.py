@@ -32,6 +32,7 @@ from services.cli_common import (
     positive_int,
     scenario_from_args,
 )
+from services.coordinator.faults import Injector, check_targets, parse_fault
 
 CHILD_EXIT_WAIT_S = 20.0
 EXIT_TERMINATED = 143
@@ -67,22 +68,29 @@ def _spawn(name: str, module: str, args: list[str], log, env: dict) -> Child:
 
 
 def start_children(sc: Scenario, endpoint: str, prefix: str, out: Path, log, extra: list[str] | None = None,
-                   agents: bool = True, kids: list[Child] | None = None) -> list[Child]:
+                   agents: bool = True, kids: list[Child] | None = None,
+                   foxglove_port: int | None = None) -> list[Child]:
     """Recorder, coordinator, environment, robots; all but the coordinator ask the coordinator for the scenario.
 
     Children are appended to `kids` as they start, so an interrupt half-way still lets the caller stop them all.
+    With `foxglove_port`, the recorder (which sees every message) also serves the views live on that port.
     """
     kids = [] if kids is None else kids
-    bus = ["--connect", endpoint, "--prefix", prefix]
+    from services import acl  # noqa: PLC0415
+
+    def bus(name: str) -> list[str]:  # each process its own credentials (services.acl), or --insecure
+        return ["--connect", endpoint, "--prefix", prefix, *acl.child_args(acl.credentials_dir(out), name)]
+
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "PLUME_PARENT_PID": str(os.getpid())}
     sc_file = out.with_suffix(".scenario.json")
     sc_file.write_bytes(msgspec.json.encode(sc))
-    kids.append(_spawn("recorder", "recordings", ["--out", str(out), *bus], log, env))
-    kids.append(_spawn("coordinator", "services.coordinator", ["--scenario-json", str(sc_file), *bus, *(extra or [])],
-                       log, env))
-    kids.append(_spawn("env", "services.environment", bus, log, env))
+    live = [] if foxglove_port is None else ["--foxglove-port", str(foxglove_port)]
+    kids.append(_spawn("recorder", "recordings", ["--out", str(out), *live, *bus("recorder")], log, env))
+    kids.append(_spawn("coordinator", "services.coordinator",
+                       ["--scenario-json", str(sc_file), *bus("coordinator"), *(extra or [])], log, env))
+    kids.append(_spawn("env", "services.environment", bus("env"), log, env))
     for i in range(1, sc.robots.count + 1 if agents else 1):
-        kids.append(_spawn(f"robot-{i}", "services.agent", ["--id", str(i), *bus], log, env))
+        kids.append(_spawn(f"robot-{i}", "services.agent", ["--id", str(i), *bus(f"robot-{i}")], log, env))
     return kids
 
 
@@ -102,7 +110,8 @@ def stop_children(kids: list[Child], grace: float = CHILD_EXIT_WAIT_S) -> None:
         end = time.monotonic() + 3.0
 
 
-def watch(node, keys: Keys, run: Run, kids: list[Child], sc: Scenario, progress: bool) -> None:
+def watch(node, keys: Keys, run: Run, kids: list[Child], sc: Scenario, progress: bool,
+          injector: Injector | None = None) -> None:
     """Follow the run until the coordinator exits; update the progress bar from the ticks."""
     from tqdm import tqdm  # noqa: PLC0415
 
@@ -113,6 +122,8 @@ def watch(node, keys: Keys, run: Run, kids: list[Child], sc: Scenario, progress:
     t_start = None
     try:
         while coord.proc.poll() is None or not node.inbox.empty():
+            if injector is not None:
+                injector.poll()
             try:
                 key, data = node.inbox.get(timeout=0.2)
             except queue.Empty:
@@ -123,6 +134,11 @@ def watch(node, keys: Keys, run: Run, kids: list[Child], sc: Scenario, progress:
             except msgspec.MsgspecError:
                 continue
             if isinstance(msg, m.Tick):
+                if injector is not None:
+                    injector.on_time(msg.t)
+                    for line in injector.log:
+                        bar.write(f"fault: {line}", file=sys.stderr)
+                    injector.log.clear()
                 if t_start is None:
                     t_start = time.monotonic()
                     bar.set_description("running")
@@ -166,6 +182,10 @@ def summarise(out: Path, keys: Keys, wall_s: float) -> tuple[dict, str]:
     stats = [m.decoder(m.Stats).decode(data) for t in rec.topics if t.startswith(keys.stats(""))
              for _, data in rec.raw(t)]
     published, recorded, differ = bus_counts(stats, rec.topics, keys)
+    lost = {i for t in rec.topics if t == keys.topology for _, data in rec.raw(t)
+            for i in m.decoder(m.Topology).decode(data).lost}
+    reporting = {st.source for st in stats}
+    silent_lost = len({f"robot-{i}" for i in lost} - reporting)
     a = analyze(rec)
     d = to_dict(a)
     for e in ("tracking_error", "formation_error"):
@@ -173,7 +193,7 @@ def summarise(out: Path, keys: Keys, wall_s: float) -> tuple[dict, str]:
             d[e].pop("series", None)
     d.pop("metadata", None)
     return ({"recording": str(out), "published": published, "recorded": recorded, "differ": differ,
-             "participants_reporting": len(stats), "wall_s": round(wall_s, 2), "analysis": d}, table(a))
+             "participants_reporting": len(stats), "robots_lost": silent_lost, "wall_s": round(wall_s, 2), "analysis": d}, table(a))
 
 
 def print_summary(s: dict, text: str) -> None:
@@ -181,6 +201,21 @@ def print_summary(s: dict, text: str) -> None:
     print(text)
     print(f"messages    published {s['published']}, recorded {s['recorded']} ({same})")
     print(f"wall time   {s['wall_s']:.1f} s")
+
+
+FOXGLOVE_PORT = 8765  # Foxglove's default
+
+
+def _unwritable(out: Path) -> str:
+    """Why the recording (and the .log beside it) cannot be created in out's folder; '' if it can."""
+    import tempfile  # noqa: PLC0415
+
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out.parent, prefix=".plume-up-"):
+            return ""
+    except OSError as e:
+        return e.strerror or str(e)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -195,8 +230,52 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--prefix", default="plume", help="key-expression prefix (default plume)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    g = p.add_argument_group("access control and TLS (see README, 'Access control')")
+    g.add_argument("--insecure", action="store_true",
+                   help="no credentials, no access control: for debugging (said on stderr and in the recording)")
+    g.add_argument("--tls", action="store_true",
+                   help="the router listens on TLS (default tls/127.0.0.1:<a free port>); needs the three files below")
+    g.add_argument("--tls-cert", type=Path, default=None, metavar="PEM",
+                   help="the router's certificate (chain); its names must include the --listen host")
+    g.add_argument("--tls-key", type=Path, default=None, metavar="PEM", help="the router's private key")
+    g.add_argument("--tls-ca", type=Path, default=None, metavar="PEM",
+                   help="the CA that signed the router's certificate; every process is given it to check the router")
+    p.add_argument("--on-robot-loss", choices=["heal", "abort"], default="heal",
+                   help="heal: the chain closes over a lost robot and the run goes on (default); abort: it stops")
+    p.add_argument("--fault", action="append", type=parse_fault, default=[], metavar="SPEC",
+                   help="rehearse a fault: kill:robot-7@t=5, stop:robot-3@t=6,for=2, kill:env@t=4 (repeatable)")
+    p.add_argument("--foxglove", action="store_true",
+                   help=f"serve the Foxglove views live while the run goes on (ws://127.0.0.1:{FOXGLOVE_PORT})")
+    p.add_argument("--foxglove-port", type=positive_int, default=None, metavar="P",
+                   help=f"port of the live Foxglove view (default {FOXGLOVE_PORT}; implies --foxglove)")
     a = p.parse_args(argv)
     a.robots_count = a.robots
+    a.tls_files = None
+    if a.tls or a.tls_cert or a.tls_key or a.tls_ca:
+        from services.acl import Tls  # noqa: PLC0415
+        from services.bus import free_port  # noqa: PLC0415
+
+        files = {"--tls-cert": a.tls_cert, "--tls-key": a.tls_key, "--tls-ca": a.tls_ca}
+        if bad := [flag for flag, f in files.items() if f is None or not f.is_file()]:
+            p.error(f"argument --tls: needs the files {', '.join(bad)}")
+        if a.listen is not None and not a.listen.startswith("tls/"):
+            p.error(f"argument --listen: with --tls the router listens on tls/HOST:PORT, not {a.listen}")
+        a.listen = a.listen or f"tls/127.0.0.1:{free_port()}"
+        a.tls_files = Tls(a.tls_cert, a.tls_key, a.tls_ca)
+    elif a.listen is not None and a.listen.startswith("tls/"):
+        p.error("argument --listen: a tls/ endpoint needs --tls --tls-cert PEM --tls-key PEM --tls-ca PEM")
+    if a.insecure:
+        from services.acl import INSECURE_WARNING  # noqa: PLC0415
+
+        print(INSECURE_WARNING, file=sys.stderr, flush=True)
+    if a.out is not None and (why := _unwritable(a.out)):
+        p.error(f"argument --out/-o: cannot write {a.out}: {why}")
+    if a.foxglove or a.foxglove_port is not None:
+        from services.bus import port_free  # noqa: PLC0415
+
+        a.foxglove_port = FOXGLOVE_PORT if a.foxglove_port is None else a.foxglove_port
+        if a.foxglove_port > 65535 or not port_free("127.0.0.1", a.foxglove_port):
+            p.error(f"argument --foxglove-port: port {a.foxglove_port} is in use or not a port")
     return guarded(lambda: up(a))
 
 
@@ -207,6 +286,8 @@ def up(a) -> int:
     name = a.scenario or ("paper-single" if a.robots_count == 1 else "paper-multi")
     a.robots = a.robots_count
     sc = scenario_from_args(a, name)
+    if why := check_targets(a.fault, sc.robots.count):
+        raise UsageError(why)
     if a.listen is None:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
     else:
@@ -226,17 +307,26 @@ def up(a) -> int:
     log_path = out.with_suffix(".log")
     interrupted = 0
     kids: list[Child] = []
+    injector: Injector | None = None
     signal.signal(signal.SIGTERM, _terminate)
-    with open_router([endpoint]) as node, open(log_path, "ab") as log:
+    from services import acl  # noqa: PLC0415
+
+    with (acl.run_access(acl.credentials_dir(out), a.prefix, list(range(1, sc.robots.count + 1)),
+                         secure=not a.insecure, tls=a.tls_files) as access,
+          open_router([endpoint], access.router) as node, open(log_path, "ab") as log):
         for k in (keys.tick, keys.stop, keys.diagnostics):
             node.subscribe(k)
         try:
-            start_children(sc, endpoint, a.prefix, out, log, kids=kids)
-            watch(node, keys, run, kids, sc, progress=not a.no_progress)
+            start_children(sc, endpoint, a.prefix, out, log, kids=kids, foxglove_port=a.foxglove_port,
+                           extra=["--on-robot-loss", a.on_robot_loss])
+            injector = Injector(a.fault, {k.name: k.proc.pid for k in kids})
+            watch(node, keys, run, kids, sc, progress=not a.no_progress, injector=injector)
         except KeyboardInterrupt as e:
             interrupted = EXIT_TERMINATED if isinstance(e, Terminated) else EXIT_INTERRUPTED
             node.put(keys.stop, m.encode(m.Stop(step=max(run.last_step, 0), t=0.0, reason="interrupted", ok=False)))
         finally:
+            if injector is not None:
+                injector.resume_all()
             stop_children(kids)
         wall = time.monotonic() - t0
     out.with_suffix(".scenario.json").unlink(missing_ok=True)
@@ -249,8 +339,8 @@ def up(a) -> int:
         print(f"run failed: {reason}; recording in {out}, logs in {log_path}", file=sys.stderr)
         return 3
     s, text = summarise(out, keys, wall)
-    expected = sc.robots.count + 2  # robots, environment, coordinator
-    if s["participants_reporting"] != expected:
+    expected = sc.robots.count + 2 - s["robots_lost"]  # robots still running, environment, coordinator
+    if s["participants_reporting"] < expected:
         s["differ"].append(f"{expected - s['participants_reporting']} participants sent no counts")
         s["recorded"] = -1
     if a.json:

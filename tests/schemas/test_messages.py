@@ -23,7 +23,7 @@ def test_round_trip_is_exact():
 def test_json_schema_root_is_an_object(kind):
     s = json.loads(m.json_schema(kind))
     assert s["type"] == "object" and s["title"] == m.schema_name(kind)
-    assert "properties" in s and "step" in s["properties"] or kind is m.Stats
+    assert ("properties" in s and "step" in s["properties"]) or kind is m.Stats
 
 
 def test_non_finite_numbers_never_decode():

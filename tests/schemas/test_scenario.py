@@ -21,7 +21,8 @@ def test_paper_scenarios_follow_the_paper():
     assert single.plume.source_c == 3.0 and single.plume.k == 0.5
     c1, cn = single.robots.control, multi.robots.control
     assert (c1.c0, c1.k4, c1.k3, c1.k6, single.clock.t_deploy) == (0.3, 6.0, 5.0, 5.0, 2.0)
-    assert (cn.c0, cn.k4, cn.k5, cn.k3, cn.k6, cn.k7, cn.l_dis, cn.t_switch) == (0.1, 3.0, 5.0, 5.0, 5.0, 20.0, 2.0, 6.0)
+    assert (cn.c0, cn.k4, cn.k3, cn.k6, cn.k7, cn.l_dis, cn.t_switch) == (0.1, 3.0, 5.0, 5.0, 20.0, 2.0, 6.0)
+    assert cn.k5 == 10.0  # the paper has 5; the README says why and how to run with it
     assert multi.robots.count == 30 and multi.clock.t_end == 12.0
 
 
