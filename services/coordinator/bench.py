@@ -2,6 +2,7 @@
 
   plume-bench field                      one field step, ours vs py-pde on the same grid, as a ratio
   plume-bench bus --robots 10,30,100     full co-simulation steps/s vs a bare barrier at each N
+  plume-bench errors --robots 3,10,30    the paper's errors at the end of the run against N
   plume-bench bus --robots 10,30 --acl   ... and the same run again with access control, side by side
 """
 
@@ -144,6 +145,11 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--acl", action="store_true",
                    help="also run each N with access control (plume-up's default) and show both rates")
     b.add_argument("--pairs", type=positive_int, default=3, help="with --acl: plain/ACL run pairs per N (default 3)")
+    e = sub.add_parser("errors", help="the paper's indices at the end of the run against N (plume-sim)")
+    e.add_argument("--robots", type=_robot_list, default=[3, 5, 10, 20, 30, 50, 100],
+                   help="comma-separated N (default 3,5,10,20,30,50,100)")
+    e.add_argument("--scenario", default="paper-multi")
+    e.add_argument("--plot", type=Path, default=None, metavar="FILE.png", help="also draw both errors against N")
     args = sys.argv[1:] if argv is None else argv
     if args[:1] == ["field"]:
         from services.environment.bench_field import main as field  # noqa: PLC0415
@@ -152,6 +158,11 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(args)
 
     def body() -> int:
+        if a.what == "errors":
+            from services.coordinator.scaling import run  # noqa: PLC0415
+
+            run(a.robots, a.scenario, a.plot)
+            return 0
         if a.what != "bus":
             raise UsageError(f"unknown benchmark {a.what}")
         return bus(a)
