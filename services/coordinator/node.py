@@ -38,7 +38,7 @@ class Outcome:
     reason: str
 
 
-class RunFailed(Exception):
+class RunFailedError(Exception):
     """The run cannot go on; the message names who and when."""
 
 
@@ -93,7 +93,7 @@ class Clock:
             for k in range(self.sc.clock.steps + 1):
                 self.node.put(self.keys.tick, m.encode(m.Tick(step=k, t=self.t(k))))
                 self.wait_step(k)
-        except RunFailed as e:
+        except RunFailedError as e:
             self.rep.diag(k, self.t(k), "error", "run stopped", str(e))
             return Outcome(False, k, str(e))
         return Outcome(True, self.sc.clock.steps, "all steps done")
@@ -116,7 +116,7 @@ class Clock:
         return ""
 
     def wait_step(self, k: int) -> None:
-        """Return when EnvDone(k) arrives; heal over lost robots on the way; RunFailed if the run cannot go on."""
+        """Return when EnvDone(k) arrives, healing over lost robots on the way; RunFailedError if it cannot go on."""
         deadline = time.monotonic() + self.sc.clock.deadline
         named = False
         while True:
@@ -129,12 +129,12 @@ class Clock:
                     named, deadline = True, time.monotonic() + self.sc.clock.grace
                     continue
                 if not late.robots:
-                    raise RunFailed(late.reason) from None
+                    raise RunFailedError(late.reason) from None
                 self.lose(k, late.robots, f"silent for {self.sc.clock.deadline + self.sc.clock.grace:g} s")
                 named, deadline = False, time.monotonic() + self.sc.clock.deadline
                 continue
             if key == PARENT_GONE:
-                raise RunFailed("plume-up is gone")
+                raise RunFailedError("plume-up is gone")
             if key == ALIVE:
                 self.on_liveliness(k, *data)
                 continue
@@ -144,7 +144,7 @@ class Clock:
             elif isinstance(msg, m.EnvDone) and msg.step == k:
                 return
             elif isinstance(msg, m.Stop):
-                raise RunFailed(f"stopped by another participant: {msg.reason}")
+                raise RunFailedError(f"stopped by another participant: {msg.reason}")
 
     def on_liveliness(self, k: int, key: str, alive: bool) -> None:
         if alive:
@@ -152,9 +152,9 @@ class Clock:
             return
         self.alive.discard(key)
         if key == self.keys.alive("env"):
-            raise RunFailed(f"the environment was lost at step {k} (t = {self.t(k):.2f} s)")
+            raise RunFailedError(f"the environment was lost at step {k} (t = {self.t(k):.2f} s)")
         if key == self.keys.alive("recorder"):
-            raise RunFailed(f"the recorder was lost at step {k} (t = {self.t(k):.2f} s)")
+            raise RunFailedError(f"the recorder was lost at step {k} (t = {self.t(k):.2f} s)")
         rid = self._robot_of(key)
         if rid is not None and rid in self.ids:
             self.lose(k, [rid], "its process died (liveliness token gone)")
@@ -168,11 +168,11 @@ class Clock:
         names = ", ".join(f"robot {r}" for r in robots)
         what = f"{names} lost at step {k} (t = {self.t(k):.2f} s): {why}"
         if self.policy == "abort":
-            raise RunFailed(what)
+            raise RunFailedError(what)
         self.ids = [i for i in self.ids if i not in robots]
         self.want -= {self.keys.alive("robot", r) for r in robots}
         if not self.ids:
-            raise RunFailed(what + "; no robot is left")
+            raise RunFailedError(what + "; no robot is left")
         self.epoch += 1
         self.rep.diag(k, self.t(k), "warning", "robot lost", f"{what}; the chain heals to {len(self.ids)} robots")
         self.node.put(self.keys.topology, m.encode(m.Topology(step=k + 1, t=self.t(k + 1), ids=list(self.ids),

@@ -43,7 +43,7 @@ def test_single_robot_tracks_the_front_within_2_percent(single):
 
 def test_single_robot_goes_all_the_way_around_the_front(single):
     _, a = single
-    t, c, geom = a.rec.fields()[-1]
+    _, c, geom = a.rec.fields()[-1]
     front = nearest_curve(front_curves(c, geom, float(a.c0[-1])), a.x[-1])
     assert front is not None and front.closed
     turns = abs(winding(a.x[:, 0, :], front.centroid)) / (2 * np.pi)

@@ -5,6 +5,7 @@ Every test uses a free port, a timeout, and kills whatever it started, even when
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -38,10 +39,8 @@ def _finish(p, timeout):
 
 def _kill_all(p):
     for pid in processes_started_by(p.pid):
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
     if p.poll() is None:
         os.killpg(p.pid, signal.SIGKILL)
         p.wait()
@@ -134,7 +133,7 @@ def test_children_leave_when_plume_up_is_killed(tmp_path):
     (["--robots", "2", "--duration", "-1"], "positive"),
 ])
 def test_bad_command_line_is_one_line_and_exit_2(args, says):
-    r = subprocess.run([*UP, *args], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([*UP, *args], capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 2
     assert says in r.stderr and r.stderr.strip().count("\n") == 0 and "Traceback" not in r.stderr
 
@@ -147,5 +146,5 @@ def test_port_in_use_is_refused(tmp_path):
         s.listen()
         port = s.getsockname()[1]
         r = subprocess.run([*UP, "--robots", "1", "--listen", f"tcp/127.0.0.1:{port}", "--out",
-                            str(tmp_path / "x.mcap")], capture_output=True, text=True, timeout=60)
+                            str(tmp_path / "x.mcap")], capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 2 and "in use" in r.stderr and "Traceback" not in r.stderr

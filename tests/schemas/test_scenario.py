@@ -57,7 +57,7 @@ def test_missing_file_is_refused():
 def test_overrides_are_validated():
     sc = scn.with_overrides(scn.load("paper-multi"), robots=5, law="paper", seed=3, t_end=4.0)
     assert (sc.robots.count, sc.robots.control.law, sc.seed, sc.clock.t_end) == (5, "paper", 3, 4.0)
-    with pytest.raises(scn.ScenarioError, match="clock.t_end"):
+    with pytest.raises(scn.ScenarioError, match=r"clock\.t_end"):
         scn.with_overrides(scn.load("paper-multi"), t_end=1.0)
 
 
@@ -65,10 +65,11 @@ def test_overrides_are_validated():
 def test_command_line_refuses_a_bad_file_with_exit_2(tmp_path, cmd):
     f = tmp_path / "bad.toml"
     f.write_text(BAD[0][0])
-    args = [sys.executable, "-c", f"from {'services.coordinator.sim' if cmd == 'plume-sim' else 'services.environment.cli'}"
-            f" import {'main' if cmd == 'plume-sim' else 'field_main'} as m; raise SystemExit(m())", "--scenario", str(f)]
+    sim, field = ("services.coordinator.sim", "main"), ("services.environment.cli", "field_main")
+    module, func = sim if cmd == "plume-sim" else field
+    args = [sys.executable, "-c", f"from {module} import {func} as m; raise SystemExit(m())", "--scenario", str(f)]
     if cmd == "plume-field":
         args += ["--time", "1", "--out", str(tmp_path / "f.npz")]
-    r = subprocess.run(args, capture_output=True, text=True, timeout=60)
+    r = subprocess.run(args, capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and "plume.k" in r.stderr and "Traceback" not in r.stderr
