@@ -262,7 +262,7 @@ def end_lines(a: Analysis) -> list[str]:
     """The state at the last step, relative to the scales the paper's claims are about."""
     c0 = float(a.c0[-1])
     out = [f"at the end  tracking error {100 * a.tracking[-1] / c0:.3g} % of c0"]
-    if a.formation is not None and a.spacing is not None and math.isfinite(a.formation[-1]):
+    if a.formation is not None and a.spacing is not None and math.isfinite(a.formation[-1]) and a.spacing[-1] > 0:
         out[0] += (f", formation error {100 * a.formation[-1] / a.spacing[-1]:.3g} % of the mean spacing"
                    f" ({a.spacing[-1]:.3g} m)")
     if (heal := reformed_after_loss(a)) is not None:

@@ -146,8 +146,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="also run each N with access control (plume-up's default) and show both rates")
     b.add_argument("--pairs", type=positive_int, default=3, help="with --acl: plain/ACL run pairs per N (default 3)")
     e = sub.add_parser("errors", help="the paper's indices at the end of the run against N (plume-sim)")
-    e.add_argument("--robots", type=_robot_list, default=[3, 5, 10, 20, 30, 50, 100],
-                   help="comma-separated N (default 3,5,10,20,30,50,100)")
+    e.add_argument("--robots", type=_robot_list, default=[5, 10, 20, 30, 50, 100],
+                   help="comma-separated N (default 5,10,20,30,50,100)")
     e.add_argument("--scenario", default="paper-multi")
     e.add_argument("--plot", type=Path, default=None, metavar="FILE.png", help="also draw both errors against N")
     args = sys.argv[1:] if argv is None else argv

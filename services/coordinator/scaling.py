@@ -29,7 +29,7 @@ def errors_at_end(n: int, scenario: str, workdir: Path) -> dict:
            "tracking_rms_pct_c0_after_4s": 100 * float(((a.tracking[a.t >= 4.0] ** 2).mean()) ** 0.5) / c0,
            "formation_pct_spacing": None, "spacing_m": None, "coverage_pct": None, "boundary_gap_m": None,
            "wall_s": wall}
-    if a.formation is not None and a.spacing is not None:
+    if a.formation is not None and a.spacing is not None and a.spacing[-1] > 0:
         row["formation_pct_spacing"] = 100 * float(a.formation[-1] / a.spacing[-1])
         row["spacing_m"] = float(a.spacing[-1])
     if a.front is not None:
