@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -36,3 +39,14 @@ def processes_started_by(parent_pid: int) -> list[int]:
         if mark in env.split(b"\0") and ") Z " not in stat:
             out.append(int(d.name))
     return out
+
+
+def kill_run(p: subprocess.Popen) -> None:
+    """Kill a plume-up started with start_new_session=True and every process it started, whatever state it is in."""
+    for pid in processes_started_by(p.pid):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    if p.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+        p.wait()

@@ -10,13 +10,11 @@ names every attempt. Sessions without credentials or with a wrong password are r
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import queue
 import re
 import shutil
-import signal
 import stat
 import subprocess
 import sys
@@ -33,7 +31,7 @@ from services import acl
 from services.bus import BusParams, Node, free_port
 from services.cli_common import BusError
 from services.coordinator import sim
-from tests.conftest import processes_started_by
+from tests.conftest import kill_run
 
 UP = [sys.executable, "-c", "from services.coordinator.up import main; raise SystemExit(main())"]
 K = Keys()
@@ -161,20 +159,13 @@ def _start(args, env=None, stdout=subprocess.PIPE):
                             text=True, start_new_session=True, env=env)
 
 
-def _kill_all(p):
-    for pid in processes_started_by(p.pid):
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
-    if p.poll() is None:
-        os.killpg(p.pid, signal.SIGKILL)
-        p.wait()
 
 
 def _finish(p, timeout=90):
     try:
         out, err = p.communicate(timeout=timeout)
     finally:
-        _kill_all(p)
+        kill_run(p)
     return p.returncode, out, err
 
 
@@ -241,7 +232,7 @@ def test_robot_3_cannot_command_robot_5_tick_the_clock_forge_sensors_or_read_the
             attempts = thief.counts.published
         code, _, stderr = _finish(p)
     finally:
-        _kill_all(p)
+        kill_run(p)
     assert code == 0, stderr[-2000:]
     stdout = re.sub(r"\x1b\[[0-9;]*m", "", log.read_text())  # colours, if zenoh's log has any
     published, recorded = _summary_counts(stdout)
@@ -290,7 +281,7 @@ def test_a_message_to_a_robot_that_is_not_its_neighbour_passes_the_router_and_is
             assert p.poll() is None, "the attempt must happen during the run"
         code, stdout, stderr = _finish(p)
     finally:
-        _kill_all(p)
+        kill_run(p)
     assert code == 0, stderr[-2000:]
     summary = json.loads(stdout)
     assert summary["published"] == summary["recorded"]
@@ -344,7 +335,7 @@ def test_tls_on_loopback_with_access_control(tmp_path):
         assert _refused(endpoint, other) < 10.0, "a router the client's CA did not sign must be refused"
         code, stdout, stderr = _finish(p)
     finally:
-        _kill_all(p)
+        kill_run(p)
     assert code == 0, stderr[-2000:]
     summary = json.loads(stdout)
     assert summary["published"] == summary["recorded"] > 0
@@ -362,7 +353,7 @@ def test_insecure_lets_anyone_in_and_says_so(tmp_path):
             pass  # no credentials needed
         code, stdout, stderr = _finish(p)
     finally:
-        _kill_all(p)
+        kill_run(p)
     assert code == 0, stderr[-2000:]
     assert acl.INSECURE_WARNING in stderr and acl.INSECURE_WARNING in out.with_suffix(".log").read_text()
     assert "--insecure" in read_recording(out).metadata()["run"]["command"]

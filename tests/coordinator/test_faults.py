@@ -5,8 +5,6 @@ every key. Each run is short (few robots, a few simulated seconds) and everythin
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -21,7 +19,7 @@ from schemas.keys import Keys
 from services.bus import BusParams, Node, free_port
 from services.cli_common import BusError
 from services.coordinator import sim
-from tests.conftest import processes_started_by
+from tests.conftest import kill_run, processes_started_by
 
 pytestmark = pytest.mark.slow
 UP = [sys.executable, "-c", "from services.coordinator.up import main; raise SystemExit(main())"]
@@ -37,11 +35,7 @@ def _up(tmp_path, *args, timeout=120, insecure=True):
     try:
         stdout, stderr = p.communicate(timeout=timeout)
     finally:
-        for pid in processes_started_by(p.pid):
-            os.kill(pid, signal.SIGKILL)
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+        kill_run(p)
     assert processes_started_by(p.pid) == [], "a process was left behind"
     return p.returncode, stdout, stderr, out
 
@@ -182,11 +176,7 @@ def test_garbage_on_every_key_changes_nothing(tmp_path):
                         sent += 1
         _, stderr = p.communicate(timeout=60)
     finally:
-        for pid in processes_started_by(p.pid):
-            os.kill(pid, signal.SIGKILL)
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+        kill_run(p)
     assert p.returncode in (0, 4), stderr[-2000:]  # 4: the recording holds more than the participants published
     assert sent > 100
     ref = tmp_path / "ref.mcap"

@@ -5,7 +5,6 @@ Every test uses a free port, a timeout, and kills whatever it started, even when
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import signal
@@ -18,7 +17,7 @@ import pytest
 from recordings.mcap_io import read_recording
 from schemas import scenario as scn
 from services.coordinator import sim
-from tests.conftest import processes_started_by
+from tests.conftest import kill_run, processes_started_by
 
 pytestmark = pytest.mark.slow
 UP = [sys.executable, "-c", "from services.coordinator.up import main; raise SystemExit(main())"]
@@ -33,17 +32,10 @@ def _finish(p, timeout):
     try:
         out, err = p.communicate(timeout=timeout)
     finally:
-        _kill_all(p)
+        kill_run(p)
     return p.returncode, out, err
 
 
-def _kill_all(p):
-    for pid in processes_started_by(p.pid):
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
-    if p.poll() is None:
-        os.killpg(p.pid, signal.SIGKILL)
-        p.wait()
 
 
 def _truth_bytes(path):
@@ -96,7 +88,7 @@ def test_interrupt_stops_every_child_and_finishes_the_recording(tmp_path, sig, c
         os.kill(p.pid, sig)
         rc, _, err = _finish(p, 60)
     finally:
-        _kill_all(p)
+        kill_run(p)
     assert rc == code, err[-2000:]
     assert "interrupted" in err and "Traceback" not in err
     rec = read_recording(out)
@@ -122,7 +114,7 @@ def test_children_leave_when_plume_up_is_killed(tmp_path):
             time.sleep(0.2)
         assert processes_started_by(p.pid) == []
     finally:
-        _kill_all(p)
+        kill_run(p)
     assert read_recording(out).truth_raw(), "the recorder finished what it had"
 
 

@@ -3,7 +3,6 @@ a full or unwritable disk stops the run with one clear line, the recorder's queu
 
 from __future__ import annotations
 
-import contextlib
 import errno
 import io
 import json
@@ -24,7 +23,7 @@ from schemas import messages as m
 from schemas.keys import Keys
 from services.bus import Counts
 from services.runtime import Reporter
-from tests.conftest import processes_started_by
+from tests.conftest import kill_run, processes_started_by
 
 K = Keys()
 PY = sys.executable
@@ -152,13 +151,6 @@ def test_unwritable_output_or_bad_input_is_one_line_at_once(cmd, says):
     assert time.monotonic() - t0 < 10
 
 
-def _kill_all(p: subprocess.Popen) -> None:
-    for pid in processes_started_by(p.pid):
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
-    if p.poll() is None:
-        os.killpg(p.pid, signal.SIGKILL)
-        p.wait()
 
 
 def _recorder_pid(up_pid: int) -> int | None:
@@ -189,7 +181,7 @@ def test_kill_9_of_the_recorder_leaves_a_readable_file_and_recover_mends_it(tmp_
         _, err = p.communicate(timeout=40)  # the coordinator sees the recorder gone and stops the run
         assert p.returncode != 0 and "recorder" in err and "Traceback" not in err
     finally:
-        _kill_all(p)
+        kill_run(p)
     assert processes_started_by(p.pid) == []
     a = subprocess.run([PY, "-m", "recordings.analyze_cli", str(out), "--json"], check=False,
                        capture_output=True, text=True, timeout=60)

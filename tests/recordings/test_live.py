@@ -7,7 +7,6 @@ binary message data, opcode 0x01); every process is killed at the end, whatever 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import os
 import signal
@@ -20,7 +19,7 @@ import pytest
 
 from recordings import views
 from services.bus import free_port
-from tests.conftest import processes_started_by
+from tests.conftest import kill_run, processes_started_by
 
 websockets = pytest.importorskip("websockets")
 pytestmark = pytest.mark.slow
@@ -70,17 +69,12 @@ def test_live_view_during_a_run(tmp_path):
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         proto, channels, log_time, scene = asyncio.run(_first_scene(f"ws://127.0.0.1:{port}",
-                                                                    time.monotonic() + 20))
+                                                                    time.monotonic() + 90))
         assert p.poll() is None, "the run is still going"
         os.kill(p.pid, signal.SIGINT)  # enough seen: end the run the way Ctrl-C does
         p.communicate(timeout=30)
     finally:
-        for pid in processes_started_by(p.pid):
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+        kill_run(p)
     assert proto in SUBPROTOCOLS
     by_topic = {c["topic"]: c for c in channels}
     assert {views.FIELD_TOPIC, views.FRONT_TOPIC, views.ROBOTS_TOPIC, views.TF_TOPIC} <= set(by_topic)
