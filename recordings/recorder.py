@@ -36,6 +36,7 @@ from recordings.views import View, ViewBuilder
 from schemas import messages as m
 from schemas.keys import Keys
 from schemas.scenario import Scenario
+from schemas.validate import decode
 from services.bus import PARENT_GONE, BusParams, Node
 from services.cli_common import UsageError
 from services.runtime import Reporter
@@ -109,15 +110,14 @@ class Recorder:
 
     def record(self, key: str, data: bytes) -> msgspec.Struct | None:
         """Write one sample (OSError if the file cannot take it); its decoded message, None if rejected."""
-        kind = self.keys.kind_of(key)
-        msg = _decode(kind, data)
+        msg, reason = decode(self.keys, key, data)
         self._unflushed = True
         if msg is None:
-            reason = f"not a valid {getattr(kind, '__name__', 'message')}"
-            self.writer.add(self.keys.prefix + "/rejected", Rejected, m.encode(Rejected(key, reason, data)), self._t_ns)
+            self.writer.add(self.keys.rejected, Rejected, m.encode(Rejected(key, reason or "", data)), self._t_ns)
             return None
+        kind = type(msg)
         t = getattr(msg, "t", None)
-        if t is not None:
+        if t is not None and t >= self.t:  # the log time never runs backwards (a Stop sent without a time)
             self.t, self._t_ns = t, max(0, round(t * 1e9))
             self.step = getattr(msg, "step", self.step)
         self.writer.add(key, kind, data, self._t_ns)
@@ -280,10 +280,3 @@ def _fail(node: Node, keys: Keys, rep: Reporter, rec: Recorder, reason: str) -> 
     return EXIT_FAILED
 
 
-def _decode(kind: type | None, data: bytes) -> msgspec.Struct | None:
-    if kind is None:
-        return None
-    try:
-        return m.decoder(kind).decode(data)
-    except (msgspec.ValidationError, msgspec.DecodeError):
-        return None

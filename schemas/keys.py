@@ -85,6 +85,11 @@ class Keys:
     def everything(self) -> str:
         return f"{self.prefix}/**"
 
+    @property
+    def rejected(self) -> str:
+        """In recordings only: payloads that arrived on a key but were not a valid message of its type."""
+        return f"{self.prefix}/rejected"
+
     def stats(self, source: str) -> str:
         return f"{self.prefix}/stats/{source}"
 
@@ -106,11 +111,11 @@ class Keys:
                 return m.Truth
             case ["env", "field"]:
                 return m.FieldSnapshot
-            case ["robot", _, "sensors"]:
+            case ["robot", i, "sensors"] if i.isdigit():
                 return m.Sensors
-            case ["robot", _, "cmd"]:
+            case ["robot", i, "cmd"] if i.isdigit():
                 return m.Command
-            case ["robot", _, "to", _]:
+            case ["robot", i, "to", j] if i.isdigit() and j.isdigit():
                 return m.NeighbourMsg
             case ["analysis", "errors"]:
                 return m.Errors

@@ -100,19 +100,17 @@ class Deploy(_Conf):
     """Where robots start at t_deploy.
 
     kind = "arc": evenly on an arc of `radius` about `center` from angle `start` to `stop` (degrees);
-    kind = "line": evenly on the segment from `start_point` to `end_point`;
-    kind = "front": evenly on a short arc of the c = c0 front nearest `center`, offset outward by `offset`.
+    kind = "line": evenly on the segment from `start_point` to `end_point`.
+    `heading` (degrees) is every robot's initial heading.
     """
 
-    kind: Literal["arc", "line", "front"] = "arc"
+    kind: Literal["arc", "line"] = "arc"
     center: Point = (10.0, 5.0)
     radius: Positive = 1.0
     start: float = 0.0
     stop: float = 90.0
     start_point: Point = (0.0, 0.0)
     end_point: Point = (1.0, 0.0)
-    offset: float = 0.0
-    arc_length: Positive = 2.0
     heading: float = 0.0
 
 
@@ -267,6 +265,3 @@ def with_overrides(sc: Scenario, *, robots: int | None = None, law: str | None =
         raise ScenarioError(f"{sc.name}: {_field_message(e)}") from None
 
 
-def to_toml_dict(sc: Scenario) -> dict:
-    """The scenario as plain data (for MCAP metadata and the recording's reproduction line)."""
-    return msgspec.to_builtins(sc)

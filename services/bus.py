@@ -192,11 +192,6 @@ class Node:
             p = self._pubs[key] = Publisher(self.session, key, self.counts)
         return p
 
-    def drop_publisher(self, key: str) -> None:
-        p = self._pubs.pop(key, None)
-        if p is not None:
-            p.undeclare()
-
     def put(self, key: str, data: bytes) -> None:
         self.publisher(key).put(data)
 

@@ -22,6 +22,11 @@ def resolve_scenario(a: argparse.Namespace, params: BusParams) -> Scenario:
     """--scenario (with overrides) if given, else ask the run's coordinator (a remote agent needs only --connect)."""
     if a.scenario:
         return scenario_from_args(a)
+    given = [f for f, v in (("--set", a.settings), ("--law", a.law), ("--seed", a.seed),
+                            ("--duration", a.duration), ("--robots", getattr(a, "robots", None))) if v]
+    if given:
+        raise UsageError(f"{', '.join(given)} need --scenario: without it the run's scenario comes from the "
+                         "coordinator, whole")
     keys = Keys(a.prefix)
     end = time.monotonic() + a.wait
     with Node(params) as node:

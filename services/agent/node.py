@@ -27,8 +27,8 @@ COORDINATOR_LOST = "@coordinator-lost"
 class Mailbox:
     """Sensors and neighbour messages held by step until the step that uses them."""
 
-    def __init__(self, domain: Domain) -> None:
-        self.domain = domain
+    def __init__(self, domain: Domain, robots: int) -> None:
+        self.domain, self.robots = domain, robots
         self.sensors: dict[int, m.Sensors] = {}
         self.neigh: dict[int, dict[int, m.NeighbourMsg]] = {}
 
@@ -36,7 +36,9 @@ class Mailbox:
         """Keep msg if it can be used; else say why not.
 
         Sensors of step k come only after this robot's command of step k - 1 (the environment needs it), so
-        only the next step's sensors are acceptable; a neighbour's message can be of step k - 1 or k."""
+        only the next step's sensors are acceptable; a neighbour's message can be of step k - 1 or k. Whether
+        its sender is a neighbour is decided when the step that uses it is taken (`take`), with the chain in
+        force then: a new neighbour's message may arrive before the Topology that makes it one."""
         if isinstance(msg, m.Sensors):
             if msg.step != next_step:
                 return f"sensors of step {msg.step} while at step {next_step}"
@@ -48,8 +50,8 @@ class Mailbox:
             return None
         if msg.step not in (next_step - 1, next_step):
             return f"neighbour message of step {msg.step} while at step {next_step}"
-        if msg.sender not in model.neighbours_at(msg.step):
-            return f"message from robot {msg.sender}, which is not a neighbour at step {msg.step}"
+        if not 1 <= msg.sender <= self.robots or msg.sender == model.robot_id:
+            return f"message from robot {msg.sender}, which is not a robot of this run"
         box = self.neigh.setdefault(msg.step, {})
         if msg.sender in box:
             return f"duplicate message from robot {msg.sender} for step {msg.step}"
@@ -60,9 +62,12 @@ class Mailbox:
         s = self.sensors.get(k)
         return s is not None and s.epoch <= epoch and model.expects(k) <= self.neigh.get(k - 1, {}).keys()
 
-    def take(self, k: int, model: AgentModel) -> tuple[m.Sensors, dict[int, m.NeighbourMsg]]:
+    def take(self, k: int, model: AgentModel) -> tuple[m.Sensors, dict[int, m.NeighbourMsg], list[m.NeighbourMsg]]:
+        """Step k's inputs, and the messages of step k - 1 from robots that are not neighbours (to refuse)."""
         box = self.neigh.pop(k - 1, {})
-        return self.sensors.pop(k), {i: box[i] for i in model.expects(k)}
+        want = model.expects(k)
+        strangers = [msg for i, msg in box.items() if i not in want and i not in model.neighbours_at(k - 1)]
+        return self.sensors.pop(k), {i: box[i] for i in want}, strangers
 
     def missing(self, k: int, model: AgentModel, epoch: int) -> list[str]:
         s = self.sensors.get(k)
@@ -85,7 +90,7 @@ def run(sc: Scenario, rid: int, params: BusParams, prefix: str = "plume") -> int
                               lambda _k, alive: None if alive else node.inbox.put((COORDINATOR_LOST, b"")))
         node.token(keys.alive("robot", rid))
         rep.ready()
-        box, k, epoch = Mailbox(sc.domain), 0, 0
+        box, k, epoch = Mailbox(sc.domain, sc.robots.count), 0, 0
         while True:
             try:
                 key, data = node.inbox.get(timeout=WAIT_LOG_S)
@@ -99,8 +104,9 @@ def run(sc: Scenario, rid: int, params: BusParams, prefix: str = "plume") -> int
                 rep.log("the coordinator is gone: stopping")
                 break
             msg, why = decode(keys, key, data)
+            t_k = sc.clock.t_deploy + k * sc.clock.dt
             if msg is None:
-                rep.reject(k, 0.0, key, why)
+                rep.reject(k, t_k, key, why)
                 continue
             if isinstance(msg, m.Stop):
                 break
@@ -113,13 +119,17 @@ def run(sc: Scenario, rid: int, params: BusParams, prefix: str = "plume") -> int
                 model.set_topology(msg.ids, msg.step)
                 epoch = msg.epoch
             elif not isinstance(msg, m.Sensors | m.NeighbourMsg):
-                rep.reject(k, 0.0, key, f"{type(msg).__name__} is not for a robot")
+                rep.reject(k, t_k, key, f"{type(msg).__name__} is not for a robot")
                 continue
             elif why := box.offer(msg, k, model):
                 rep.reject(k, msg.t, key, why)
                 continue
             while box.ready(k, model, epoch):
-                cmd, outs = model.step(*box.take(k, model))
+                sensors, inbox, strangers = box.take(k, model)
+                for s in strangers:
+                    rep.reject(k, t_k, keys.to(s.sender, rid), f"message from robot {s.sender}, which is not a "
+                                                               f"neighbour at step {s.step}")
+                cmd, outs = model.step(sensors, inbox)
                 for out in outs:  # neighbours first: once the environment has our command, they have these
                     node.put(keys.to(rid, out.receiver), m.encode(out))
                 node.put(keys.cmd(rid), m.encode(cmd))

@@ -7,6 +7,7 @@ ticking side. `plume-bench bus` puts a full step's time next to this floor.
 from __future__ import annotations
 
 import argparse
+import os
 import queue
 import subprocess
 import sys
@@ -14,7 +15,7 @@ import time
 
 from schemas import messages as m
 from schemas.keys import Keys
-from services.bus import BusParams, Node
+from services.bus import PARENT_GONE, BusParams, Node
 
 
 def _ack_key(keys: Keys, i: int) -> str:
@@ -30,7 +31,7 @@ def participant(i: int, params: BusParams, prefix: str) -> int:
         node.token(keys.alive("robot", i))
         while True:
             key, data = node.inbox.get()
-            if key == keys.stop:
+            if key in (keys.stop, PARENT_GONE):
                 return 0
             ack.put(data)
 
@@ -41,8 +42,9 @@ def measure(node: Node, keys: Keys, endpoint: str, n: int, ticks: int, timeout: 
     node.subscribe(f"{keys.prefix}/bench/ack/*", q)
     alive: set[str] = set()
     node.watch_liveliness(f"{keys.prefix}/alive/robot/*", lambda k, a: (alive.add if a else alive.discard)(k))
+    env = {**os.environ, "PLUME_PARENT_PID": str(os.getpid())}  # they leave if the bench dies (services.bus)
     procs = [subprocess.Popen([sys.executable, "-m", "services.coordinator.barrier", "--id", str(i),
-                               "--connect", endpoint, "--prefix", keys.prefix], stdin=subprocess.DEVNULL)
+                               "--connect", endpoint, "--prefix", keys.prefix], stdin=subprocess.DEVNULL, env=env)
              for i in range(1, n + 1)]
     try:
         end = time.monotonic() + timeout

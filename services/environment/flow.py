@@ -29,7 +29,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from schemas.scenario import Flow, Scenario
+from schemas.scenario import Flow, Scenario, ScenarioError
 from services.environment.grid import FaceVelocity, Grid
 
 SOLVER_VERSION = "seibold-mac-1"  # bump whenever a change alters the computed field: it invalidates caches
@@ -38,7 +38,7 @@ VISCOUS = 1.0  # dt <= VISCOUS * (1/re) / |u|max^2: see `time_step`
 DIVERGENCE_TOL = 1e-8  # max |div u| after a projection; the Poisson solve is direct, so this is round-off
 
 
-class SteadyStateError(RuntimeError):
+class SteadyStateError(ScenarioError):
     """The flow did not reach a steady state within `Flow.max_time`."""
 
 

@@ -61,10 +61,6 @@ class Grid:
         """Meshgrid (X, Y) of cell centres, each (ny, nx)."""
         return np.meshgrid(self.xc, self.yc)
 
-    @property
-    def cell_area(self) -> float:
-        return self.hx * self.hy
-
 
 @dataclass(frozen=True)
 class FaceVelocity:

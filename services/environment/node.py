@@ -6,7 +6,6 @@ running robot's Command(k) is in, apply them together in robot order, advance th
 
 from __future__ import annotations
 
-import math
 import queue
 
 import msgspec
@@ -110,6 +109,4 @@ def _check_command(c: m.Command, collecting: int | None, cmds: dict, world: Worl
         return f"command from robot {c.id}, which is not running"
     if c.id in cmds:
         return f"duplicate command of robot {c.id} for step {c.step}"
-    if not all(math.isfinite(v) for v in (*c.tau, c.r)):
-        return "non-finite command"
     return None

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from schemas.messages import Command, FieldSnapshot, Sensors, Truth
-from schemas.scenario import Deploy, Scenario
+from schemas.scenario import Deploy, Scenario, ScenarioError
 from services.environment.flow import make_flow
 from services.environment.grid import Grid
 from services.environment.sensors import FieldSampler, Sample, add_noise
@@ -35,7 +35,7 @@ def deploy_positions(d: Deploy, n: int) -> np.ndarray:
     if d.kind == "arc":
         ang = np.radians(d.start + s * (d.stop - d.start))
         return np.asarray(d.center) + d.radius * np.column_stack([np.cos(ang), np.sin(ang)])
-    raise ValueError(f"robots.deploy.kind = {d.kind!r} is not supported")
+    raise ScenarioError(f"robots.deploy.kind = {d.kind!r} is not supported")
 
 
 def rotation(theta: np.ndarray) -> np.ndarray:

@@ -26,10 +26,12 @@ UP = [sys.executable, "-c", "from services.coordinator.up import main; raise Sys
 FAST = ["--set", "clock.deadline=1", "--set", "clock.grace=1"]
 
 
-def _up(tmp_path, *args, timeout=120, insecure=True):
+def _up(tmp_path, *args, timeout=300, insecure=True):  # the first run of a session solves the flow
+    """Run plume-up to its end; access control off unless asked (it is plume-up's default: test_acl.py and the
+    first test below run with it)."""
     out = tmp_path / "run.mcap"
     cmd = [*UP, "--scenario", "paper-multi", "--out", str(out), "--no-progress", "--json", *args]
-    if insecure and "--insecure" not in cmd and _has_flag("--insecure"):
+    if insecure:
         cmd.append("--insecure")
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
@@ -40,18 +42,13 @@ def _up(tmp_path, *args, timeout=120, insecure=True):
     return p.returncode, stdout, stderr, out
 
 
-def _has_flag(flag: str) -> bool:
-    from services.coordinator import up
-
-    return flag in open(up.__file__).read()
-
-
 def _diagnostics(out):
     return read_recording(out).diagnostics()
 
 
 def test_a_killed_robot_is_noticed_within_a_second_and_the_chain_heals(tmp_path):
-    code, stdout, stderr, out = _up(tmp_path, "--robots", "6", "--duration", "3", "--fault", "kill:robot-3@t=3")
+    code, stdout, stderr, out = _up(tmp_path, "--robots", "6", "--duration", "3", "--fault", "kill:robot-3@t=3",
+                                    insecure=False)
     assert code == 0, stderr[-2000:]
     rec = read_recording(out)
     lost = [d for d in rec.diagnostics() if d.event == "robot lost"]
@@ -144,6 +141,7 @@ def _garbage(keys: Keys, step: int):
     yield keys.tick, m.encode(m.Tick(step=step + 100, t=0.0))
     yield keys.env_done, m.encode(m.EnvDone(step=step + 100, t=0.0, commands=0))
     yield keys.topology, raw({"step": "x"})
+    yield "plume/robot/x/cmd", m.encode(c)  # not a robot key at all
 
 
 def test_garbage_on_every_key_changes_nothing(tmp_path):
@@ -151,9 +149,7 @@ def test_garbage_on_every_key_changes_nothing(tmp_path):
     port = free_port()
     out = tmp_path / "run.mcap"
     cmd = [*UP, "--robots", "3", "--scenario", "paper-multi", "--duration", "2", "--out", str(out),
-           "--listen", f"tcp/127.0.0.1:{port}", "--no-progress"]
-    if _has_flag("--insecure"):
-        cmd.append("--insecure")
+           "--listen", f"tcp/127.0.0.1:{port}", "--no-progress", "--insecure"]  # the flooder has no credentials
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     sent, last = 0, -1
     try:
@@ -177,7 +173,8 @@ def test_garbage_on_every_key_changes_nothing(tmp_path):
         _, stderr = p.communicate(timeout=60)
     finally:
         kill_run(p)
-    assert p.returncode in (0, 4), stderr[-2000:]  # 4: the recording holds more than the participants published
+    # 4: the recording holds the flood besides what the participants published, so the counts differ on purpose
+    assert p.returncode in (0, 4), stderr[-2000:]
     assert sent > 100
     ref = tmp_path / "ref.mcap"
     sim.run(scn.with_overrides(scn.load("paper-multi"), robots=3, t_end=4.0), ref)
@@ -186,7 +183,9 @@ def test_garbage_on_every_key_changes_nothing(tmp_path):
     rec = read_recording(out)
     stats = [m.decoder(m.Stats).decode(d) for t in rec.topics if "/stats/" in t for _, d in rec.raw(t)]
     dropped = sum(sum(st.dropped.values()) for st in stats)
-    assert dropped > 0.5 * sent, f"{dropped} of {sent} bad messages counted as dropped"
+    # every bad message is refused by each process that receives it (at least one: the key has a subscriber,
+    # except the one that is not a robot key, which only the recorder receives and keeps on plume/rejected)
+    assert dropped >= sent - sent // len(list(_garbage(keys, 0))), f"{dropped} of {sent} bad messages refused"
     assert any(d.event == "dropped message" for d in rec.diagnostics())
 
 

@@ -27,9 +27,10 @@ def test_json_schema_root_is_an_object(kind):
 
 
 def test_non_finite_numbers_never_decode():
-    bad = m.encode(msgspec.structs.replace(SENS, c=math.nan))
-    assert decode(K, K.sensors(4), bad) == (None, decode(K, K.sensors(4), bad)[1])
-    assert decode(K, K.sensors(4), bad)[0] is None
+    as_null = m.encode(msgspec.structs.replace(SENS, c=math.nan))  # msgspec writes NaN as null
+    assert decode(K, K.sensors(4), as_null)[0] is None
+    literal = m.encode(SENS).replace(b'"c":0.1', b'"c":NaN')
+    assert decode(K, K.sensors(4), literal)[0] is None
     big = m.encode(SENS).replace(b'"c":0.1', b'"c":1e999')
     assert decode(K, K.sensors(4), big)[0] is None
 
@@ -41,6 +42,7 @@ def test_non_finite_numbers_never_decode():
     (K.to(3, 4), m.encode(m.NeighbourMsg(step=1, t=0.0, sender=2, receiver=4, x_hat=(0, 0), a_grad_c=(0, 1),
                                          boundary=False)), "2->4 on key 3->4"),
     ("plume/elsewhere", b"{}", "no message type"),
+    ("plume/robot/x/cmd", b"{}", "no message type"),
 ])
 def test_bad_input_is_refused_with_a_reason(key, data, why):
     msg, reason = decode(K, key, data)
