@@ -39,7 +39,7 @@ def full_run_rate(n: int, steps: int, scenario: str, workdir: Path,
     from schemas.scenario import load, with_overrides  # noqa: PLC0415
     from services import acl  # noqa: PLC0415
     from services.bus import free_port, open_router  # noqa: PLC0415
-    from services.coordinator.up import start_children, stop_children  # noqa: PLC0415
+    from services.coordinator.up import Joined, start_children, stop_children  # noqa: PLC0415
 
     base = load(scenario)
     sc = with_overrides(base, robots=n, t_end=base.clock.t_deploy + steps * base.clock.dt)
@@ -51,7 +51,7 @@ def full_run_rate(n: int, steps: int, scenario: str, workdir: Path,
           open_router([endpoint], access.router) as node, open(out.with_suffix(".log"), "ab") as log):
         node.subscribe(keys.tick)
         node.subscribe(keys.stop)
-        kids = start_children(sc, endpoint, keys.prefix, out, log)
+        kids = start_children(sc, endpoint, keys.prefix, out, log, joined=Joined(node, keys))  # paced: 300 robots join
         marks: dict[int, float] = {}
         cpu0 = None
         try:

@@ -4,6 +4,10 @@ It opens the embedded Zenoh router (a session in router mode, listening on loopb
 the coordinator, the environment and N robot processes as separate programs connected to it, shows a
 progress bar from the clock's ticks, and prints a summary from the recording. Ctrl-C stops every child,
 finishes the recording and exits 130; whatever happens, no child is left running.
+
+With `--agents external` it starts all but the robots and prints what to run on the robots' hosts: each robot is
+a `plume-agent --connect ENDPOINT --id I --config robot-I.json5` started elsewhere, the coordinator waits
+`--join-timeout` seconds for them all.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from services.cli_common import (
     UsageError,
     add_scenario_args,
     guarded,
+    positive_float,
     positive_int,
     scenario_from_args,
 )
@@ -36,6 +41,9 @@ from services.coordinator.faults import Injector, check_targets, parse_fault
 
 CHILD_EXIT_WAIT_S = 20.0
 EXIT_TERMINATED = 143
+JOIN_WINDOW = 16  # processes started and not yet joined, at most (start_children)
+JOIN_TIMEOUT_S = {"local": 120.0, "external": 300.0}  # the coordinator's wait for every participant
+LIST_AGENTS_UP_TO = 6  # robots to run elsewhere: one line each up to this many, else a shell loop
 
 
 class Terminated(KeyboardInterrupt):
@@ -61,6 +69,27 @@ class Run:
     diagnostics: list[m.Diagnostic] = field(default_factory=list)
 
 
+class Joined:
+    """The liveliness tokens plume-up's router session sees: who has joined the run (and who has left)."""
+
+    def __init__(self, node, keys: Keys) -> None:
+        self.keys = keys
+        self.alive: set[str] = set()
+        self.events: queue.SimpleQueue[tuple[str, bool]] = queue.SimpleQueue()
+        node.watch_liveliness(keys.alive_all, self._on)
+
+    def _on(self, key: str, alive: bool) -> None:  # on zenoh's thread: short
+        (self.alive.add if alive else self.alive.discard)(key)
+        self.events.put((key, alive))
+
+    def has(self, name: str) -> bool:
+        role, _, i = name.partition("-")
+        return (self.keys.alive("robot", int(i)) if role == "robot" else self.keys.alive(name)) in self.alive
+
+    def name_of(self, key: str) -> str:
+        return key[len(self.keys.alive("")):].replace("/", "-")
+
+
 def _spawn(name: str, module: str, args: list[str], log, env: dict) -> Child:
     proc = subprocess.Popen([sys.executable, "-m", module, *args], stdin=subprocess.DEVNULL, stdout=log,
                             stderr=subprocess.STDOUT, env=env, start_new_session=True)
@@ -69,13 +98,17 @@ def _spawn(name: str, module: str, args: list[str], log, env: dict) -> Child:
 
 def start_children(sc: Scenario, endpoint: str, prefix: str, out: Path, log, extra: list[str] | None = None,
                    agents: bool = True, kids: list[Child] | None = None,
-                   foxglove_port: int | None = None) -> list[Child]:
+                   foxglove_port: int | None = None, joined: Joined | None = None) -> list[Child]:
     """Recorder, coordinator, environment, robots; all but the coordinator ask the coordinator for the scenario.
 
     Children are appended to `kids` as they start, so an interrupt half-way still lets the caller stop them all.
     With `foxglove_port`, the recorder (which sees every message) also serves the views live on that port.
+    With `joined`, a robot starts only while fewer than JOIN_WINDOW started processes have still to join: 300
+    started at once on 2 cores starved each other (and the router's handshakes) past zenoh's 10 s open timeout,
+    and two thirds of them exited before joining.
     """
     kids = [] if kids is None else kids
+    first = len(kids)
     from services import acl  # noqa: PLC0415
 
     def bus(name: str) -> list[str]:  # each process its own credentials (services.acl), or --insecure
@@ -89,9 +122,69 @@ def start_children(sc: Scenario, endpoint: str, prefix: str, out: Path, log, ext
     kids.append(_spawn("coordinator", "services.coordinator",
                        ["--scenario-json", str(sc_file), *bus("coordinator"), *(extra or [])], log, env))
     kids.append(_spawn("env", "services.environment", bus("env"), log, env))
+    coordinator = kids[first + 1]
+
+    def joining() -> int:
+        return sum(k.proc.poll() is None and not joined.has(k.name) for k in kids[first:])  # type: ignore[union-attr]
+
     for i in range(1, sc.robots.count + 1 if agents else 1):
+        while joined is not None and coordinator.proc.poll() is None and joining() >= JOIN_WINDOW:
+            time.sleep(0.02)
         kids.append(_spawn(f"robot-{i}", "services.agent", ["--id", str(i), *bus(f"robot-{i}")], log, env))
     return kids
+
+
+def router_limits(robots: int) -> tuple[tuple[str, str], ...]:
+    """Zenoh's router admits 1000 sessions and 100 handshakes in progress by default; a run needs one session per
+    process (and spare ones: a live viewer, a test's client), and external agents may all connect at once."""
+    want = robots + 64
+    return (("transport/unicast/max_sessions", str(max(1000, want))),
+            ("transport/unicast/accept_pending", str(max(100, want))))
+
+
+def _raise_file_limit(robots: int) -> None:
+    """The router holds a socket per process: lift the soft limit on open files (often 1024) as far as needed."""
+    import resource  # noqa: PLC0415
+
+    need = 2 * robots + 256
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft == resource.RLIM_INFINITY or soft >= need:
+        return
+    new = need if hard == resource.RLIM_INFINITY else min(need, hard)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (new, hard))
+    if new < need:
+        print(f"warning: open files are limited to {new} (ulimit -Hn); {robots} robots need about {need}",
+              file=sys.stderr, flush=True)
+
+
+def external_instructions(endpoint: str, robots: int, creds: Path, prefix: str, secure: bool,
+                          join_timeout: float) -> str:
+    """What to run on the robots' hosts, for `--agents external` (printed on stderr)."""
+    import ipaddress  # noqa: PLC0415
+
+    host = endpoint.split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        ip = None
+    connect, out = endpoint, [f"waiting up to {join_timeout:g} s for {robots} robot(s) to join (--join-timeout); "
+                              "on the robots' host(s), with this project installed:"]
+    if host == "localhost" or (ip is not None and ip.is_loopback):
+        out.append(f"  NOTE: the router listens on {endpoint}, loopback only: another host cannot reach it; "
+                   "run plume-up with --listen tcp/<an address of this host>:PORT")
+    elif ip is not None and ip.is_unspecified:
+        connect = endpoint.replace(host, "<an address of this host>", 1)
+    tail = ("" if prefix == "plume" else f" --prefix {prefix}") + ("" if secure else " --insecure")
+    if secure:
+        out.append(f"  copy there the credentials of each robot it runs (secret; removed here when the run ends), "
+                   f"e.g. scp {creds}/robot-{{1..{robots}}}.json5 HOST:")
+        tail += " --config robot-{i}.json5"
+    cmd = f"plume-agent --connect {connect} --id {{i}}{tail}"
+    if robots <= LIST_AGENTS_UP_TO:
+        out += [f"    {cmd.format(i=i)}" for i in range(1, robots + 1)]
+    else:
+        out.append(f"    for I in $(seq 1 {robots}); do {cmd.format(i='$I')} & done; wait")
+    return "\n".join(out)
 
 
 def stop_children(kids: list[Child], grace: float = CHILD_EXIT_WAIT_S) -> None:
@@ -111,19 +204,26 @@ def stop_children(kids: list[Child], grace: float = CHILD_EXIT_WAIT_S) -> None:
 
 
 def watch(node, keys: Keys, run: Run, kids: list[Child], sc: Scenario, progress: bool,
-          injector: Injector | None = None) -> None:
+          injector: Injector | None = None, joined: Joined | None = None) -> None:
     """Follow the run until the coordinator exits; update the progress bar from the ticks."""
     from tqdm import tqdm  # noqa: PLC0415
 
     steps = sc.clock.steps
     coord = next(k for k in kids if k.name == "coordinator")
     bar = tqdm(total=steps, unit="step", disable=not progress, dynamic_ncols=True, file=sys.stderr,
-               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}] {postfix}")
-    t_start = None
+               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}]{postfix}")
+    t_start, robots_in = None, 0
     try:
         while coord.proc.poll() is None or not node.inbox.empty():
             if injector is not None:
                 injector.poll()
+            while joined is not None and not joined.events.empty():  # external robots: who joins (or leaves early)
+                key, alive = joined.events.get()
+                if key.startswith(keys.alive("robot") + "/"):
+                    robots_in += 1 if alive else -1
+                    if alive or t_start is None:
+                        bar.write(f"{joined.name_of(key)} {'joined' if alive else 'left'} "
+                                  f"({robots_in} of {sc.robots.count})", file=sys.stderr)
             try:
                 key, data = node.inbox.get(timeout=0.2)
             except queue.Empty:
@@ -193,7 +293,8 @@ def summarise(out: Path, keys: Keys, wall_s: float) -> tuple[dict, str]:
             d[e].pop("series", None)
     d.pop("metadata", None)
     return ({"recording": str(out), "published": published, "recorded": recorded, "differ": differ,
-             "participants_reporting": len(stats), "robots_lost": silent_lost, "wall_s": round(wall_s, 2), "analysis": d}, table(a))
+             "participants_reporting": len(stats), "robots_lost": silent_lost, "wall_s": round(wall_s, 2),
+             "analysis": d}, table(a))
 
 
 def print_summary(s: dict, text: str) -> None:
@@ -222,6 +323,12 @@ def main(argv: list[str] | None = None) -> int:
     p = Parser(prog="plume-up", description="Run the co-simulation on this machine: embedded Zenoh router, "
                                             "coordinator, environment, one process per robot, recorder.")
     p.add_argument("--robots", "-n", type=positive_int, required=True, metavar="N")
+    p.add_argument("--agents", choices=["local", "external"], default="local",
+                   help="local: start the N robot processes here (default); external: start the rest, print what "
+                        "to run on the robots' hosts and wait for N plume-agent processes to join")
+    p.add_argument("--join-timeout", type=positive_float, default=None, metavar="S",
+                   help=f"seconds the coordinator waits for every participant (default {JOIN_TIMEOUT_S['local']:g}, "
+                        f"with --agents external {JOIN_TIMEOUT_S['external']:g})")
     add_scenario_args(p, robots=False)
     p.add_argument("--out", "-o", type=Path, default=None, metavar="PATH.mcap",
                    help="recording (default recordings/<scenario>-<N>robots-<law>-up-<time>.mcap)")
@@ -279,8 +386,24 @@ def main(argv: list[str] | None = None) -> int:
     return guarded(lambda: up(a))
 
 
+@contextlib.contextmanager
+def _router(endpoint: str, inserts: tuple[tuple[str, str], ...]):
+    """The embedded router. A link to a host that vanished (a cut cable) makes zenoh's close time out after about
+    10 s (zenoh.ZError): the run is over by then, so say so and go on to the summary rather than lose it."""
+    from services.bus import open_router  # noqa: PLC0415
+
+    node = open_router([endpoint], inserts)
+    try:
+        yield node
+    finally:
+        try:
+            node.close()
+        except Exception as e:  # zenoh.ZError (only services.bus imports zenoh)
+            print(f"warning: closing the router: {e}", file=sys.stderr, flush=True)
+
+
 def up(a) -> int:
-    from services.bus import check_endpoint, free_port, open_router, port_free  # noqa: PLC0415
+    from services.bus import check_endpoint, free_port, port_free  # noqa: PLC0415
     from services.coordinator.sim import default_out  # noqa: PLC0415
 
     name = a.scenario or ("paper-single" if a.robots_count == 1 else "paper-multi")
@@ -288,6 +411,12 @@ def up(a) -> int:
     sc = scenario_from_args(a, name)
     if why := check_targets(a.fault, sc.robots.count):
         raise UsageError(why)
+    external = a.agents == "external"
+    if external and (far := [f for f in a.fault if f.target.startswith("robot-")]):
+        raise UsageError(f"--fault {far[0]}: with --agents external the robots run elsewhere (plume-up can strike "
+                         "env, coordinator or recorder)")
+    join_timeout = a.join_timeout or JOIN_TIMEOUT_S[a.agents]
+    _raise_file_limit(sc.robots.count)
     if a.listen is None:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
     else:
@@ -313,14 +442,21 @@ def up(a) -> int:
 
     with (acl.run_access(acl.credentials_dir(out), a.prefix, list(range(1, sc.robots.count + 1)),
                          secure=not a.insecure, tls=a.tls_files) as access,
-          open_router([endpoint], access.router) as node, open(log_path, "ab") as log):
+          _router(endpoint, access.router + router_limits(sc.robots.count)) as node,
+          open(log_path, "ab") as log):
         for k in (keys.tick, keys.stop, keys.diagnostics):
             node.subscribe(k)
+        joined = Joined(node, keys)
         try:
             start_children(sc, endpoint, a.prefix, out, log, kids=kids, foxglove_port=a.foxglove_port,
-                           extra=["--on-robot-loss", a.on_robot_loss])
+                           extra=["--on-robot-loss", a.on_robot_loss, "--startup-timeout", f"{join_timeout:g}"],
+                           agents=not external, joined=joined)
+            if external:
+                print(external_instructions(endpoint, sc.robots.count, access.directory, a.prefix, access.secure,
+                                            join_timeout), file=sys.stderr, flush=True)
             injector = Injector(a.fault, {k.name: k.proc.pid for k in kids})
-            watch(node, keys, run, kids, sc, progress=not a.no_progress, injector=injector)
+            watch(node, keys, run, kids, sc, progress=not a.no_progress, injector=injector,
+                  joined=joined if external else None)
         except KeyboardInterrupt as e:
             interrupted = EXIT_TERMINATED if isinstance(e, Terminated) else EXIT_INTERRUPTED
             node.put(keys.stop, m.encode(m.Stop(step=max(run.last_step, 0), t=0.0, reason="interrupted", ok=False)))
