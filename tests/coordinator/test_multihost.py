@@ -14,7 +14,6 @@ import itertools
 import os
 import shlex
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -25,7 +24,7 @@ import pytest
 from recordings.mcap_io import read_recording
 from schemas import scenario as scn
 from services.coordinator import sim
-from tests.conftest import processes_started_by
+from tests.conftest import kill_run, processes_started_by
 
 pytestmark = pytest.mark.slow
 ROUTER_IP, PORT = "10.213.0.1", 7447
@@ -78,16 +77,6 @@ def _in_ns(ns: str, cmd: list[str], cwd: Path, stdout, stderr=subprocess.STDOUT)
                             stdin=subprocess.DEVNULL, start_new_session=True)
 
 
-def _kill(p: subprocess.Popen) -> None:
-    for pid in processes_started_by(p.pid):
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
-    if p.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(p.pid, signal.SIGKILL)
-        p.wait()
-
-
 def _wait_for(what, timeout: float, p: subprocess.Popen, err: Path):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -135,8 +124,8 @@ def _run(tmp_path: Path, ns: dict[str, str], duration: float, extra: list[str], 
                 a.wait(timeout=15)
     finally:
         for a in agents:
-            _kill(a)
-        _kill(p)
+            kill_run(a)
+        kill_run(p)
     assert processes_started_by(p.pid) == [], "a process was left behind"
     assert not out.with_suffix(".credentials").exists(), "the credentials outlived the run"
     return p.returncode, up_out.read_text(), up_err.read_text(), out, agents
