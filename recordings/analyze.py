@@ -1,25 +1,22 @@
 """Analysis of a recording: the paper's two indices over a run, and their comparison across runs.
 
 "After the robots reached the front" means from the first time the tracking error fell below 5 % of c0;
-mean and max are taken over that window (the whole run if it never did). `python -m recordings.analyze
---bench [PATH]` measures the reader (messages/second) and the analysis time.
+mean and max are taken over that window (the whole run if it never did). The input is a `Recording`: read from
+a file, or collected in memory during an in-process run (`recordings.observers.Collector`).
 """
 
 from __future__ import annotations
 
 import json
 import math
-import tempfile
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from recordings import metrics
-from recordings.mcap_io import Recording, RecordingError, RecordingWriter, read_recording, time_ns
-from schemas.keys import Keys
-from schemas.messages import Command, Diagnostic, FieldSnapshot, Truth, encode
+from recordings.mcap_io import Recording, RecordingError
+from schemas.messages import Diagnostic, Truth
 
 
 @dataclass
@@ -110,7 +107,7 @@ def analyze(rec: Recording) -> Analysis:
     track, form, spac = np.empty(s), np.full(s, np.nan), np.full(s, np.nan)
     k = 0
     for seg in _segments(truths):
-        X = np.array([tr.x for tr in seg], dtype=float).reshape(len(seg), len(seg[0].ids), 2)
+        X = np.array([[(p.x, p.y) for p in tr.x] for tr in seg], dtype=float).reshape(len(seg), len(seg[0].ids), 2)
         C = np.array([tr.c for tr in seg], dtype=float).reshape(len(seg), len(seg[0].ids))
         sl = slice(k, k + len(seg))
         x[sl, [col[i] for i in seg[0].ids]] = X
@@ -148,7 +145,7 @@ def final_front(rec: Recording, last: Truth) -> dict | None:
     if not fields or len(last.ids) < 2:
         return None
     t, c, geom = fields[-1]
-    x = np.asarray(last.x, dtype=float)
+    x = np.asarray([(p.x, p.y) for p in last.x], dtype=float)
     curve = nearest_curve(front_curves(c, geom, last.c0), x)
     if curve is None:
         return None
@@ -183,7 +180,8 @@ def to_dict(a: Analysis) -> dict:
     return {
         "path": str(a.rec.path), "robots": a.robots, "ids": a.ids, "steps": len(a.truths),
         "t_start": float(a.t[0]), "t_end": float(a.t[-1]), "duration": float(a.t[-1] - a.t[0]),
-        "scenario": a.info("scenario", "name"), "law": a.info("law"), "c0": float(a.c0[-1]),
+        "scenario": a.info("scenario", "name"), "controller": a.info("controller", "law"),
+        "protocol": a.rec.protocol, "c0": float(a.c0[-1]),
         "recording": {"truncated": a.rec.truncated, "problem": a.rec.problem or None,
                       "unread_bytes": a.rec.unread_bytes, "steps_expected": a.steps_expected,
                       "steps_lost": a.steps_lost},
@@ -225,7 +223,7 @@ def table(a: Analysis) -> str:
     """The short human-readable summary plume-analyze prints."""
     trunc = truncation_line(a)
     lines = [f"recording   {a.rec.path} ({'truncated' if trunc else 'complete'})",
-             f"scenario    {a.info('scenario', 'name') or '?'}   law {a.info('law') or '?'}"
+             f"scenario    {a.info('scenario', 'name') or '?'}   controller {a.info('controller', 'law') or '?'}"
              + (f"   seed {a.info('seed')}" if a.info("seed") else ""),
              f"robots      {a.robots}",
              f"steps       {len(a.truths)} (step {a.step[0]}..{a.step[-1]}), t = {a.t[0]:.2f} .. {a.t[-1]:.2f} s,"
@@ -303,7 +301,7 @@ def compare(a: Analysis, b: Analysis) -> dict:
 def compare_table(a: Analysis, b: Analysis, cmp: dict) -> str:
     rows = [("recording", str(a.rec.path), str(b.rec.path)), ("robots", str(a.robots), str(b.robots)),
             ("steps", str(len(a.truths)), str(len(b.truths))),
-            ("law", a.info("law") or "?", b.info("law") or "?")]
+            ("controller", a.info("controller", "law") or "?", b.info("controller", "law") or "?")]
     for (n, *va), (_, *vb) in zip(_index_rows(a), _index_rows(b), strict=True):
         labels = ("final", "mean", "max", "below 5 % from")
         rows += [(f"{n} {lab}", x, y) for lab, x, y in zip(labels, va, vb, strict=True)] if va[0] else [(n, "", "")]
@@ -332,67 +330,3 @@ def sources(a: Analysis) -> list[tuple[float, float]]:
             if isinstance(obj, list) and all(isinstance(p, list) and len(p) == 2 for p in obj):
                 return [(float(p[0]), float(p[1])) for p in obj]
     return []
-
-
-def write_synthetic(path: str | Path, *, robots: int = 30, steps: int = 1000, dt: float = 0.01,
-                    field_every: int = 25, grid: tuple[int, int] = (200, 100)) -> None:
-    """A recording shaped like a plume-sim run (Truth, one Command per robot per step, field snapshots).
-
-    The field is a spreading Gaussian puff at (10, 5); the robots start off the c0 front and converge to it.
-    """
-    keys, amp, c0, (nx, ny) = Keys(), 3.0, 0.1, grid
-    gx, gy = np.meshgrid((np.arange(nx) + 0.5) * 20 / nx - 10, (np.arange(ny) + 0.5) * 10 / ny - 5)
-    ang0 = np.linspace(0, 1.5 * np.pi, robots)
-    jitter = np.random.default_rng(0).normal(0, 0.05, robots)
-    with RecordingWriter(path) as w:
-        w.add_metadata("run", {"scenario": "synthetic", "law": "default", "robots": str(robots),
-                               "steps": str(steps), "sources": "[[10.0, 5.0]]"})
-        for k in range(steps):
-            t = 2.0 + k * dt
-            sig = 1.0 + 0.1 * t
-            ns = time_ns(t)
-            if k % field_every == 0:
-                c = (amp * np.exp(-(gx**2 + gy**2) / (2 * sig**2))).astype("<f4")
-                w.add(keys.field, FieldSnapshot, encode(FieldSnapshot(k, t, 0.0, 0.0, 20 / nx, 10 / ny, nx, ny,
-                                                                      c.tobytes())), ns)
-            ang = ang0 + 0.2 * t + jitter * math.exp(-(t - 2))
-            rad = sig * math.sqrt(2 * math.log(amp / c0)) * (1 + 0.3 * math.exp(-3 * (t - 2)) * np.cos(ang0))
-            x = np.stack([10 + rad * np.cos(ang), 5 + rad * np.sin(ang)], axis=-1)
-            cr = amp * np.exp(-(rad**2) / (2 * sig**2))
-            w.add(keys.truth, Truth, encode(Truth(k, t, list(range(robots)), [tuple(p) for p in x.tolist()],
-                                                  ang.tolist(), cr.tolist(), c0)), ns)
-            for i, p in enumerate(x.tolist()):
-                w.add(keys.cmd(i), Command, encode(Command(k, t, i, (1.0, 0.0), 0.2, (0.1, 0.2), False,
-                                                           "track", tuple(p), 3.0)), ns)
-
-
-def bench(path: str | Path | None = None, repeat: int = 3) -> dict[str, float]:
-    """Reader throughput (messages/second) and analysis time (read + analyse, no plot) of one file.
-
-    Without `path`, a synthetic 30-robot 1000-step recording is written to a temporary directory.
-    """
-    with tempfile.TemporaryDirectory() as tmp:
-        p = Path(path) if path is not None else Path(tmp) / "synthetic.mcap"
-        if path is None:
-            write_synthetic(p)
-        read_s, total_s = math.inf, math.inf
-        for _ in range(repeat):
-            t0 = time.perf_counter()
-            rec = read_recording(p)
-            t1 = time.perf_counter()
-            to_dict(analyze(rec))
-            t2 = time.perf_counter()
-            read_s, total_s = min(read_s, t1 - t0), min(total_s, t2 - t0)
-        return {"messages": len(rec.messages), "bytes": p.stat().st_size, "read_s": read_s,
-                "messages_per_s": len(rec.messages) / read_s, "analyze_s": total_s}
-
-
-if __name__ == "__main__":
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="python -m recordings.analyze")
-    ap.add_argument("--bench", action="store_true", required=True, help="measure the reader and the analysis")
-    ap.add_argument("path", nargs="?", help="recording to measure (default: a synthetic 30-robot 1000-step one)")
-    r = bench(ap.parse_args().path)
-    print(f"{r['messages']} messages, {r['bytes'] / 1e6:.1f} MB: read in {r['read_s'] * 1e3:.0f} ms "
-          f"({r['messages_per_s']:,.0f} messages/s); read + analysis {r['analyze_s'] * 1e3:.0f} ms")

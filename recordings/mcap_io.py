@@ -1,36 +1,40 @@
 """MCAP writing and reading: the bytes that crossed the bus, one channel per key expression.
 
-Writing: `RecordingWriter` (start -> channels registered lazily per topic -> add -> finish).
-Reading: `read_recording` gives a `Recording`; it reads a file cut short by a crash (no footer) as
-far as its last complete chunk and says so. Nothing here imports zenoh (DESIGN.md, "Recording and Foxglove").
+Writing: `RecordingWriter` (start -> channels registered lazily per topic -> add -> finish); the schema of a
+bus channel comes from `BusSchemas` (a robot's command and payload channels carry its controller's own
+telemetry and payload schemas, from the run's Start). Reading: `read_recording` gives a `Recording`; it reads a
+file cut short by a crash (no footer) as far as its last complete chunk and says so, and recordings of the
+first wire protocol (tuples for vectors) as far as the analysis needs them. Nothing here imports zenoh.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, NamedTuple
 
+import msgspec
 import numpy as np
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from schemas.messages import Command, Diagnostic, FieldSnapshot, Truth, decoder, json_schema, schema_name
+from schemas import messages as m
+from schemas.keys import Keys
+from schemas.wire import schema_bytes, title
 
 MAGIC = b"\x89MCAP0\r\n"
-MESSAGE_ENCODING = "json"
-SCHEMA_ENCODING = "jsonschema"
+JSON, JSONSCHEMA = "json", "jsonschema"
 DEFAULT_CHUNK_SIZE = 256 * 1024
 
 
 def time_ns(t: float) -> int:
     """Simulation time (s) as MCAP log time (ns), so Foxglove's timeline is simulation time."""
-    return round(t * 1e9)
+    return max(0, round(t * 1e9))
 
 
 def _best_compression() -> CompressionType:
@@ -41,11 +45,54 @@ def _best_compression() -> CompressionType:
     return CompressionType.NONE
 
 
-class RecordingWriter:
-    """Writes bus messages to an MCAP file, JSON-encoded, one channel per key expression.
+class View(NamedTuple):
+    """One derived message to write (a Foxglove view): its channel, schema and bytes."""
 
-    Chunks are small (`chunk_size` bytes before compression) so that a crash loses little:
-    every complete chunk stays readable without the footer.
+    topic: str
+    schema_name: str
+    schema: bytes
+    data: bytes
+    log_time_ns: int
+    schema_encoding: str = JSONSCHEMA
+    message_encoding: str = JSON
+
+
+class BusSchemas:
+    """The JSON Schema of each bus channel: the message type's, with a robot's telemetry and payload fields
+    replaced by its controller's own schemas (as its Hello gave them, in the run's Start)."""
+
+    def __init__(self, keys: Keys) -> None:
+        self.keys = keys
+        self._by_robot: dict[int, m.Member] = {}
+        self._cache: dict[tuple[type, int | None], bytes] = {}
+
+    def start(self, start: m.Start) -> None:
+        self._by_robot = {int(mb.name[6:]): mb for mb in start.members if mb.name.startswith("robot-")
+                          and mb.name[6:].isdigit()}
+        self._cache.clear()
+
+    def of(self, key: str, kind: type) -> bytes:
+        robot = None
+        if kind is m.Command or kind is m.NeighbourMsg:
+            ij = self.keys.robot_of(key)
+            robot = None if ij is None else ij[0] if kind is m.Command else ij[1]
+        member = self._by_robot.get(robot) if robot is not None else None
+        ck = (kind, robot if member is not None else None)
+        if ck not in self._cache:
+            fields = None
+            if member is not None and kind is m.Command and member.telemetry_schema:
+                fields = {"telemetry": member.telemetry_schema}
+            elif member is not None and kind is m.NeighbourMsg and member.payload_schema:
+                fields = {"payload": member.payload_schema}
+            self._cache[ck] = schema_bytes(kind, fields)
+        return self._cache[ck]
+
+
+class RecordingWriter:
+    """Writes messages to an MCAP file, one channel per topic.
+
+    Chunks are small (`chunk_size` bytes before compression) so that a crash loses little: every complete
+    chunk stays readable without the footer.
     """
 
     def __init__(self, output: str | os.PathLike[str] | IO[bytes], *, chunk_size: int = DEFAULT_CHUNK_SIZE,
@@ -55,7 +102,6 @@ class RecordingWriter:
         self._writer = Writer(self._stream, chunk_size=chunk_size,
                               compression=_best_compression() if compression is None else compression)
         self._schemas: dict[tuple[str, str, bytes], int] = {}
-        self._kinds: dict[type, bytes] = {}  # message type -> its JSON Schema
         self._channels: dict[str, tuple[int, str]] = {}  # topic -> (channel id, schema name)
         self._counts: dict[str, int] = {}
         self._state = "new"
@@ -67,65 +113,61 @@ class RecordingWriter:
         self._state = "started"
         return self
 
-    def _schema_id(self, name: str, encoding: str, data: bytes) -> int:
-        key = (name, encoding, data)
-        sid = self._schemas.get(key)
-        if sid is None:
-            sid = self._schemas[key] = self._writer.register_schema(name, encoding, data)
-        return sid
-
     def _check(self, what: str) -> None:
         if self._state != "started":
             raise RuntimeError(f"RecordingWriter: cannot add {what}, the writer is {self._state}")
 
-    def _channel(self, topic: str, name: str, encoding: str, data: bytes) -> int:
-        self._check("a message")
+    def channel(self, topic: str, name: str, schema: bytes, *, schema_encoding: str = JSONSCHEMA,
+                message_encoding: str = JSON) -> int:
+        """The channel id of `topic` (registered with its schema on first use)."""
         known = self._channels.get(topic)
         if known is not None:
             if known[1] != name:
                 raise ValueError(f"topic {topic!r} already carries {known[1]}, not {name}")
             return known[0]
-        sid = self._schema_id(name, encoding, data)
-        cid = self._writer.register_channel(topic, MESSAGE_ENCODING, sid)
+        self._check("a channel")
+        key = (name, schema_encoding, schema)
+        sid = self._schemas.get(key)
+        if sid is None:
+            sid = self._schemas[key] = self._writer.register_schema(name, schema_encoding, schema)
+        cid = self._writer.register_channel(topic, message_encoding, sid)
         self._channels[topic] = (cid, name)
         return cid
 
-    def _write(self, topic: str, cid: int, data: bytes, log_time_ns: int,
-               publish_time_ns: int | None) -> None:
+    def write(self, cid: int, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """One message on a channel from `channel`, its sequence number counted per topic."""
         self._check("a message")
         seq = self._counts.get(topic, 0)
         self._writer.add_message(cid, log_time_ns, data,
                                  log_time_ns if publish_time_ns is None else publish_time_ns, sequence=seq)
         self._counts[topic] = seq + 1
 
-    def add(self, topic: str, kind: type, data: bytes, log_time_ns: int,
-            publish_time_ns: int | None = None) -> None:
-        """Record `data` (the exact bytes from the bus, unchanged) on `topic` with `kind`'s schema."""
-        name = schema_name(kind)
+    def add(self, topic: str, kind: type, data: bytes, log_time_ns: int, publish_time_ns: int | None = None,
+            schema: bytes | None = None) -> None:
+        """Record `data` (the exact bytes from the bus, unchanged) on `topic` with `kind`'s JSON Schema."""
         known = self._channels.get(topic)
-        if known is not None and known[1] == name:
-            cid = known[0]
-        else:
-            schema = self._kinds.get(kind)
-            if schema is None:
-                schema = self._kinds[kind] = json_schema(kind)
-            cid = self._channel(topic, name, SCHEMA_ENCODING, schema)
-        self._write(topic, cid, data, log_time_ns, publish_time_ns)
+        cid = known[0] if known is not None else self.channel(topic, title(kind), schema or schema_bytes(kind))
+        self.write(cid, topic, data, log_time_ns, publish_time_ns)
 
-    def add_raw(self, topic: str, schema_name: str, schema_bytes: bytes, data: bytes, log_time_ns: int, *,
-                publish_time_ns: int | None = None, schema_encoding: str = SCHEMA_ENCODING) -> None:
-        """Record a message whose schema is given as bytes (the foxglove.* views)."""
-        cid = self._channel(topic, schema_name, schema_encoding, schema_bytes)
-        self._write(topic, cid, data, log_time_ns, publish_time_ns)
+    def add_view(self, v: View) -> None:
+        cid = self.channel(v.topic, v.schema_name, v.schema, schema_encoding=v.schema_encoding,
+                           message_encoding=v.message_encoding)
+        self.write(cid, v.topic, v.data, v.log_time_ns)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._check("metadata")
         self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
 
+    def add_attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
+        self._check("an attachment")
+        self._writer.add_attachment(create_time=log_time_ns, log_time=log_time_ns, name=name, media_type=media_type,
+                                    data=data)
+
     def flush(self) -> None:
         """Close the chunk in progress and push it to the file (bounds what a crash can lose)."""
         if self._state == "started":
             self._writer.flush()
+            self._stream.flush()
 
     @property
     def counts(self) -> dict[str, int]:
@@ -158,28 +200,51 @@ class RecordingError(Exception):
 MessageTuple = tuple[str, str, int, bytes]  # topic, schema name, log time (ns), data
 
 
+class _TruthV1(msgspec.Struct, frozen=True):
+    """/truth of wire protocol 1: positions as [x, y] arrays (read for the analysis of old recordings)."""
+
+    step: int
+    t: float
+    ids: list[int]
+    x: list[tuple[float, float]]
+    theta: list[float]
+    c: list[float]
+    c0: float
+
+    def upgrade(self) -> m.Truth:
+        return m.Truth(self.step, self.t, self.ids, [m.Vec2(a, b) for a, b in self.x], self.theta, self.c, self.c0)
+
+
 @dataclass
 class Recording:
-    """Every message read from one MCAP file, in file order, with the raw bytes kept.
+    """Every message read from one MCAP file (or collected in memory), in file order, with the raw bytes kept.
 
     `truncated`: the file has no footer (a crash); what was read is every complete chunk.
     `unread_bytes`: bytes after the last complete record read (None when the file is complete).
     `lost_messages`: messages known to be missing (from the summary's statistics), None if unknown.
+    `protocol` and `keys` come from the "run" metadata (protocol 1 recordings have neither: prefix "plume").
     """
 
-    path: Path
+    path: Path | None
     messages: list[MessageTuple]
     metadata_records: list[tuple[str, dict[str, str]]]
     truncated: bool = False
     unread_bytes: int | None = None
     lost_messages: int | None = None
     problem: str = ""
+    attachments: list[tuple[str, str, bytes]] = field(default_factory=list)  # name, media type, data
     _by_topic: dict[str, list[tuple[int, bytes]]] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         for topic, _, log_time, data in self.messages:
             self._by_topic.setdefault(topic, []).append((log_time, data))
         self.schema_of = {topic: name for topic, name, _, _ in self.messages}
+        run = self.metadata().get("run", {})
+        self.protocol = int(run.get("protocol", "1")) if run.get("protocol", "1").isdigit() else 0
+        self.keys = Keys(run.get("prefix", "plume"))
+        if self.protocol not in (1, m.PROTOCOL):
+            raise RecordingError(f"{self.path}: recorded with wire protocol {self.protocol}; this plume-cosim reads "
+                                 f"protocols 1 and {m.PROTOCOL}")
 
     def __iter__(self) -> Iterator[MessageTuple]:
         return iter(self.messages)
@@ -189,59 +254,73 @@ class Recording:
         """Message count per topic."""
         return {topic: len(msgs) for topic, msgs in self._by_topic.items()}
 
-    def find_topics(self, suffix: str = "", schema: str = "") -> list[str]:
-        """Topics ending in `suffix` (and carrying schema `schema`, if given), in order of first message."""
-        return [t for t in self._by_topic
-                if t.endswith(suffix) and (not schema or self.schema_of[t] == schema)]
+    def find_topics(self, name: str) -> list[str]:
+        """Topics whose key is of the key table's `name` (`cmd`, `truth`, ...), in order of first message."""
+        if self.protocol == 1:  # sender-named keys: robot/i/cmd, robot/i/to/j, env/truth, ...
+            tail = {"cmd": "/cmd", "truth": "/env/truth", "field": "/env/field", "diagnostics": "/diagnostics",
+                    "stats": "/stats/", "topology": "/clock/topology"}.get(name, f"/{name}")
+            return [t for t in self._by_topic if t.endswith(tail) or (tail.endswith("/") and tail in t)]
+        return [t for t in self._by_topic if (hit := self.keys.match(t)) is not None and hit[0] == name]
 
     def raw(self, topic: str) -> list[tuple[int, bytes]]:
         """(log time, bytes) of one topic, in file order."""
         return self._by_topic.get(topic, [])
 
+    def decoded(self, name: str, kind: type) -> list:
+        """Every message on the key table's `name` topics, decoded as `kind`, in file order."""
+        dec = m.decoder(kind)
+        return [dec.decode(data) for topic in self.find_topics(name) for _, data in self.raw(topic)]
+
     def truth_topic(self) -> str | None:
-        found = self.find_topics("/truth")
+        found = self.find_topics("truth")
         if len(found) > 1:
             raise RecordingError(f"{self.path}: several /truth channels ({', '.join(found)})")
         return found[0] if found else None
 
-    def truth_raw(self) -> list[tuple[Truth, bytes]]:
+    def truth_raw(self) -> list[tuple[m.Truth, bytes]]:
         """Truth messages with their bytes, in step order."""
         topic = self.truth_topic()
-        dec = decoder(Truth)
-        out = [(dec.decode(data), data) for _, data in self.raw(topic)] if topic else []
+        if topic is None:
+            return []
+        if self.protocol == 1:
+            dec1 = msgspec.json.Decoder(_TruthV1)
+            out = [(dec1.decode(data).upgrade(), data) for _, data in self.raw(topic)]
+        else:
+            dec = m.decoder(m.Truth)
+            out = [(dec.decode(data), data) for _, data in self.raw(topic)]
         out.sort(key=lambda p: p[0].step)
         return out
 
-    def truth(self) -> list[Truth]:
-        return [m for m, _ in self.truth_raw()]
+    def truth(self) -> list[m.Truth]:
+        return [t for t, _ in self.truth_raw()]
 
-    def commands(self) -> dict[int, dict[int, Command]]:
-        """step -> robot id -> Command."""
-        dec = decoder(Command)
-        out: dict[int, dict[int, Command]] = {}
-        for topic in self.find_topics("/cmd", schema_name(Command)):
-            for _, data in self.raw(topic):
-                cmd = dec.decode(data)
-                out.setdefault(cmd.step, {})[cmd.id] = cmd
+    def commands(self) -> dict[int, dict[int, m.Command]]:
+        """step -> robot id -> Command (protocol 2 only)."""
+        out: dict[int, dict[int, m.Command]] = {}
+        if self.protocol == 1:
+            return out
+        for cmd in self.decoded("cmd", m.Command):
+            out.setdefault(cmd.step, {})[cmd.id] = cmd
         return dict(sorted(out.items()))
 
     def fields(self) -> list[tuple[float, np.ndarray, tuple[float, float, float, float]]]:
         """(t, c with shape (ny, nx), (x0, y0, hx, hy)) per snapshot, in time order."""
-        dec = decoder(FieldSnapshot)
         out = []
-        for topic in self.find_topics("/field", schema_name(FieldSnapshot)):
-            for _, data in self.raw(topic):
-                f = dec.decode(data)
-                c = np.frombuffer(f.c, dtype="<f4").reshape(f.ny, f.nx)
-                out.append((f.t, c, (f.x0, f.y0, f.hx, f.hy)))
+        for f in self.decoded("field", m.FieldSnapshot):
+            c = np.frombuffer(f.c, dtype="<f4").reshape(f.ny, f.nx)
+            out.append((f.t, c, (f.x0, f.y0, f.hx, f.hy)))
         out.sort(key=lambda p: p[0])
         return out
 
-    def diagnostics(self) -> list[Diagnostic]:
-        dec = decoder(Diagnostic)
-        out = [dec.decode(data) for topic in self.find_topics("/diagnostics") for _, data in self.raw(topic)]
+    def diagnostics(self) -> list[m.Diagnostic]:
+        out = self.decoded("diagnostics", m.Diagnostic)
         out.sort(key=lambda d: (d.t, d.step))
         return out
+
+    def start(self) -> m.Start | None:
+        """Who ran what (protocol 2): the run's Start."""
+        found = self.decoded("start", m.Start) if self.protocol != 1 else []
+        return found[0] if found else None
 
     def metadata(self) -> dict[str, dict[str, str]]:
         """name -> key -> value; records with the same name are merged, later ones win."""
@@ -251,7 +330,7 @@ class Recording:
         return out
 
 
-def _check_magic(path: Path) -> int:
+def check_magic(path: Path) -> int:
     try:
         size = path.stat().st_size
         with path.open("rb") as f:
@@ -281,45 +360,63 @@ def _read_complete(f: IO[bytes], path: Path) -> Recording | None:
     msgs: list[MessageTuple] = []
     for schema, channel, message in reader.iter_messages(log_time_order=False):
         msgs.append((channel.topic, schema.name if schema else "", message.log_time, message.data))
-    meta = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
+    meta = [(r.name, dict(r.metadata)) for r in reader.iter_metadata()]
+    files = [(a.name, a.media_type, a.data) for a in reader.iter_attachments()]
     lost = None
     if summary is not None and summary.statistics is not None:
         lost = max(0, summary.statistics.message_count - len(msgs))
-    return Recording(path, msgs, meta, lost_messages=lost)
+    return Recording(path, msgs, meta, lost_messages=lost, attachments=files)
+
+
+class LinearPass:
+    """One pass over an MCAP file's records in file order (what `NonSeekingReader` runs on), stopping at the
+    first record that cannot be read: chunk CRCs are checked, so a chunk cut short is never half-read. After the
+    pass, `good` is the offset after the last complete record, `complete` says whether the data section ended
+    (DataEnd or Footer reached) and `problem` why the pass stopped early ('' if it did not)."""
+
+    def __init__(self, f: IO[bytes], size: int) -> None:
+        self.f, self.size = f, size
+        self.good, self.problem, self.complete = 0, "", False
+
+    def records(self) -> Iterator[object]:
+        try:
+            for record in StreamReader(self.f, skip_magic=False, validate_crcs=True).records:
+                if isinstance(record, DataEnd | Footer):  # the rest is the summary
+                    self.complete = True
+                    return
+                yield record
+                self.good = self.f.tell()
+        except Exception as e:  # whatever the cut left behind: stop at the last complete record
+            self.problem = ("the file ends before its footer" if self.f.tell() >= self.size
+                            else f"unreadable record after byte {self.good} ({type(e).__name__})")
+            return
+        self.problem = "the file ends before its footer"
 
 
 def _read_partial(f: IO[bytes], path: Path, size: int) -> Recording:
-    """One linear pass (what `NonSeekingReader` runs on), stopping at the first incomplete record.
-
-    StreamReader is used directly so one pass gives messages and metadata; chunk CRCs are checked, so a
-    chunk cut short is never half-read.
-    """
+    """Every complete record of a file without a valid footer, in one linear pass."""
     schemas: dict[int, Schema] = {}
     channels: dict[int, tuple[str, str]] = {}
     msgs: list[MessageTuple] = []
     meta: list[tuple[str, dict[str, str]]] = []
-    good = 0  # file offset after the last complete record
-    try:
-        for record in StreamReader(f, validate_crcs=True).records:
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                sch = schemas.get(record.schema_id)
-                channels[record.id] = (record.topic, sch.name if sch else "")
-            elif isinstance(record, Message):
-                topic, name = channels[record.channel_id]
-                msgs.append((topic, name, record.log_time, record.data))
-            elif isinstance(record, Metadata):
-                meta.append((record.name, dict(record.metadata)))
-            good = f.tell()
-    except Exception as e:  # whatever the cut left behind: stop at the last complete record
-        if f.tell() >= size:
-            problem = "the file ends before its footer"
-        else:
-            problem = f"unreadable record after byte {good} ({type(e).__name__}); no valid footer"
-    else:
-        problem = "the summary section is unreadable"
-    return Recording(path, msgs, meta, truncated=True, unread_bytes=max(0, size - good), problem=problem)
+    files: list[tuple[str, str, bytes]] = []
+    scan = LinearPass(f, size)
+    for record in scan.records():
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            sch = schemas.get(record.schema_id)
+            channels[record.id] = (record.topic, sch.name if sch else "")
+        elif isinstance(record, Message):
+            topic, name = channels[record.channel_id]
+            msgs.append((topic, name, record.log_time, record.data))
+        elif isinstance(record, Metadata):
+            meta.append((record.name, dict(record.metadata)))
+        elif isinstance(record, Attachment):
+            files.append((record.name, record.media_type, record.data))
+    problem = scan.problem or "the summary section is unreadable"
+    return Recording(path, msgs, meta, truncated=True, unread_bytes=max(0, size - scan.good), problem=problem,
+                     attachments=files)
 
 
 def read_recording(path: str | os.PathLike[str]) -> Recording:
@@ -328,7 +425,7 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
     Raises `RecordingError` (one line) for a missing, empty or non-MCAP file.
     """
     p = Path(path)
-    size = _check_magic(p)
+    size = check_magic(p)
     with p.open("rb") as f:
         rec = _read_complete(f, p)
         if rec is not None:
@@ -337,4 +434,5 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
         return _read_partial(f, p, size)
 
 
-__all__ = ["Recording", "RecordingError", "RecordingWriter", "read_recording", "time_ns"]
+__all__ = ["BusSchemas", "View", "LinearPass", "Recording", "RecordingError", "RecordingWriter", "check_magic",
+           "read_recording", "time_ns"]

@@ -1,9 +1,9 @@
 """`plume-record --recover BROKEN.mcap FIXED.mcap`: a recording cut short (a crash) rewritten as a complete file.
 
-One linear pass over the input (chunk CRCs checked, so a chunk cut short is never half-copied), every schema,
-channel, message, metadata record and attachment that can be read copied as it was (encodings, log and publish
-times, sequence numbers); the output gets its own indexes, summary and footer, so the seeking reader and
-Foxglove open it like any finished recording. The input is only read.
+One linear pass over the input (`recordings.mcap_io.LinearPass`: chunk CRCs checked, so a chunk cut short is
+never half-copied), every schema, channel, message, metadata record and attachment that can be read copied as
+it was (encodings, log and publish times, sequence numbers); the output gets its own indexes, summary and
+footer, so the seeking reader and Foxglove open it like any finished recording. The input is only read.
 """
 
 from __future__ import annotations
@@ -12,11 +12,10 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.writer import Writer
 
-from recordings.mcap_io import RecordingError, _check_magic
+from recordings.mcap_io import LinearPass, RecordingError, check_magic
 
 
 @dataclass(frozen=True)
@@ -77,31 +76,27 @@ def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str]) -> Re
     if `fixed` cannot be written.
     """
     src, dst = Path(broken), Path(fixed)
-    size = _check_magic(src)
+    size = check_magic(src)
     if dst.exists() and dst.resolve() == src.resolve():
         raise RecordingError(f"{dst}: the output must not be the input")
     with src.open("rb") as f, dst.open("wb") as g:
-        records = StreamReader(f, skip_magic=False, validate_crcs=True).records
         out = Writer(g)
-        cp, started, good, problem, complete = _Copier(out), False, 0, "", False
-        try:
-            for r in records:
-                if not started:
-                    header = r if isinstance(r, Header) else Header("", "")
-                    out.start(profile=header.profile, library=header.library or "plume-cosim recover")
-                    started = True
-                if isinstance(r, DataEnd | Footer):  # the rest is the summary: indexes we write afresh
-                    complete = True
+        cp, started = _Copier(out), False
+        scan = LinearPass(f, size)
+        for r in scan.records():
+            if not started:
+                header = r if isinstance(r, Header) else Header("", "")
+                out.start(profile=header.profile, library=header.library or "plume-cosim recover")
+                started = True
+            if not isinstance(r, Header):
+                try:
+                    cp.copy(r)
+                except ValueError as e:
+                    scan.problem = str(e)
                     break
-                cp.copy(r)
-                good = f.tell()
-        except Exception as e:  # whatever the cut left behind: stop at the last complete record
-            problem = ("the input ends before its footer" if f.tell() >= size
-                       else f"unreadable record after byte {good} ({type(e).__name__})")
         if not started:
             out.start(profile="", library="plume-cosim recover")
-        if not complete and not problem:
-            problem = "the input ends before its footer"
         out.finish()
-    return Recovered(cp.messages, len(cp.channels), cp.metadata, cp.attachments, complete and not problem,
-                     problem, 0 if complete else max(0, size - good))
+    complete = scan.complete and not scan.problem
+    return Recovered(cp.messages, len(cp.channels), cp.metadata, cp.attachments, complete, scan.problem,
+                     0 if complete else max(0, size - scan.good))

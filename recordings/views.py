@@ -19,32 +19,23 @@ still writes them; a test checks they are the published ones.
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple
+from typing import Any
 
 import msgspec
 import numpy as np
 
 from recordings import metrics
 from recordings.front import front_curves
-from recordings.mcap_io import time_ns
+from recordings.mcap_io import View, time_ns
 from schemas import messages as m
 from schemas.keys import Keys
+from schemas.wire import schema_bytes
 from schemas.scenario import Scenario
 
 FRAME, PARENT_FRAME = "world", "map"
 FIELD_TOPIC, FRONT_TOPIC, ROBOTS_TOPIC, TF_TOPIC = "/view/field", "/view/front", "/view/robots", "/view/tf"
 ROBOTS_PERIOD_S = 0.05  # scene of the robots at 20 Hz simulated: smooth to watch, a fifth of a per-step scene's bytes
 NS = 1_000_000_000
-
-
-class View(NamedTuple):
-    """One message to write: the arguments of `RecordingWriter.add_raw`, in its order."""
-
-    topic: str
-    schema_name: str
-    schema: bytes
-    data: bytes
-    log_time_ns: int
 
 
 # --- Foxglove's JSON Schemas (https://github.com/foxglove/foxglove-sdk, schemas/jsonschema), without descriptions ---
@@ -178,7 +169,7 @@ class ViewBuilder:
         self._last: m.Truth | None = None
         self._shown = -1  # step of the last robots' scene
         self._tf_sent = False
-        self._errors_schema = m.json_schema(m.Errors)
+        self._errors_schema = schema_bytes(m.Errors)
 
     @classmethod
     def for_scenario(cls, sc: Scenario, keys: Keys | None = None) -> ViewBuilder:
@@ -194,7 +185,7 @@ class ViewBuilder:
                 (FRONT_TOPIC, "foxglove.SceneUpdate", SCHEMA_BYTES["foxglove.SceneUpdate"]),
                 (ROBOTS_TOPIC, "foxglove.SceneUpdate", SCHEMA_BYTES["foxglove.SceneUpdate"]),
                 (TF_TOPIC, "foxglove.FrameTransform", SCHEMA_BYTES["foxglove.FrameTransform"]),
-                (self.keys.errors, m.schema_name(m.Errors), self._errors_schema)]
+                (self.keys("errors"), m.schema_name(m.Errors), self._errors_schema)]
 
     def topics(self) -> set[str]:
         """Topics written by the views, not published on the bus (a count of bus traffic leaves them out)."""
@@ -208,7 +199,9 @@ class ViewBuilder:
                 out.append(self._tf(msg.t))
             out += self._on_truth(msg)
         elif isinstance(msg, m.Command):
-            self._x_hat[msg.id] = msg.x_hat
+            est = msg.telemetry.get("x_hat")
+            if isinstance(est, dict) and isinstance(est.get("x"), float | int) and isinstance(est.get("y"), float | int):
+                self._x_hat[msg.id] = (float(est["x"]), float(est["y"]))
             if self._pending is not None and msg.step == self._pending.step:
                 self._waiting.discard(msg.id)
                 if not self._waiting:
@@ -239,10 +232,11 @@ class ViewBuilder:
         if not tr.ids:
             return out
         n = len(tr.ids)
-        form = metrics.formation_error(np.asarray(tr.x, dtype=float).reshape(n, 2))
+        xy = [(p.x, p.y) for p in tr.x]
+        form = metrics.formation_error(np.asarray(xy, dtype=float).reshape(n, 2))
         err = m.Errors(step=tr.step, t=tr.t, tracking=float(metrics.tracking_error(np.asarray(tr.c), tr.c0)),
-                       formation=None if form is None else float(form))
-        out.append(self._view(self.keys.errors, m.schema_name(m.Errors), tr.t, m.encode(err)))
+                       formation=msgspec.UNSET if form is None else float(form))
+        out.append(self._view(self.keys("errors"), m.schema_name(m.Errors), tr.t, m.encode(err)))
         if tr.step % self.robots_every == 0:
             self._pending, self._waiting = tr, set(tr.ids)
         return out
@@ -251,13 +245,14 @@ class ViewBuilder:
         """Fig. 1/6 of the paper: boundary robots red, followers blue (turned to their heading), x_hat yellow."""
         self._shown = tr.step
         ts, s, n = stamp(max(0, time_ns(tr.t))), self.robot_size, len(tr.ids)
+        x = [(p.x, p.y) for p in tr.x]
         ends = [0, n - 1] if n > 1 else [0]
         robots = entity("robots", ts, metadata={"step": str(tr.step), "ids": " ".join(map(str, tr.ids))},
-                        spheres=[_shape(tr.x[i], Z_ROBOTS, s, RED) for i in ends],
-                        cubes=[_shape(tr.x[i], Z_ROBOTS, s, BLUE, tr.theta[i]) for i in range(1, n - 1)])
+                        spheres=[_shape(x[i], Z_ROBOTS, s, RED) for i in ends],
+                        cubes=[_shape(x[i], Z_ROBOTS, s, BLUE, tr.theta[i]) for i in range(1, n - 1)])
         est = entity("estimates", ts, spheres=[_shape(self._x_hat[i], Z_ROBOTS, s / 3, YELLOW)
                                                for i in tr.ids if i in self._x_hat])
-        chain = entity("chain", ts, lines=[_line(tr.x, Z_CHAIN, s / 6, WHITE)] if n > 1 else [])
+        chain = entity("chain", ts, lines=[_line(x, Z_CHAIN, s / 6, WHITE)] if n > 1 else [])
         return self._view(ROBOTS_TOPIC, "foxglove.SceneUpdate", tr.t,
                           {"deletions": [], "entities": [robots, est, chain]})
 

@@ -1,144 +1,139 @@
-"""Key expressions: the only place they are spelled.
+"""Key expressions: the only place they are spelled, as one table of (template, message type).
 
-All keys sit under a prefix (default "plume") so that several runs can share a router.
-Robot i publishes only `robot/i/cmd` and `robot/i/to/j` for its current neighbours j.
+All keys sit under a prefix (default "plume") so that several runs can share a router. What a process reads
+for its steps lies under its own inbox, `<who>/in/**` (robot i: `robot/i/in/**`, the environment: `env/in/**`,
+the coordinator: `clock/in/**`), so each process needs one subscriber for its step traffic. A process
+publishes step traffic only into other processes' inboxes: robot j puts `env/in/cmd/j` (its command) and
+`robot/i/in/from/j` for its current neighbours i, nothing else (README, "Key expressions").
 """
 
 from __future__ import annotations
+
+import re
+from typing import NamedTuple
 
 from schemas import messages as m
 
 DEFAULT_PREFIX = "plume"
 
 
+class Key(NamedTuple):
+    """One row of the key table: the key below the prefix, with `{i}`, `{j}`, `{name}`, `{role}` fields."""
+
+    template: str
+    kind: type | None     # the message type it carries; None: a queryable or a liveliness token
+    publisher: str
+    subscribers: str
+    what: str
+
+
+TABLE: dict[str, Key] = {
+    "tick": Key("env/in/tick", m.Tick, "coordinator", "environment", "start step k"),
+    "cmd": Key("env/in/cmd/{i}", m.Command, "robot i", "environment", "robot i's command of step k"),
+    "sensors": Key("robot/{i}/in/sensors", m.Sensors, "environment", "robot i", "robot i's own sensors of step k"),
+    "neighbour": Key("robot/{i}/in/from/{j}", m.NeighbourMsg, "robot j", "robot i",
+                     "robot j's payload of step k for its neighbour i"),
+    "done": Key("clock/in/done", m.EnvDone, "environment", "coordinator", "step k is applied"),
+    "start": Key("clock/start", m.Start, "coordinator", "everyone", "who runs what; once, before Tick(0)"),
+    "topology": Key("clock/topology", m.Topology, "coordinator", "robots, environment",
+                    "the chain from step k on, after a loss"),
+    "stop": Key("clock/stop", m.Stop, "coordinator (plume-up on Ctrl-C, the recorder on a disk error)",
+                "everyone", "the run ends"),
+    "truth": Key("env/truth", m.Truth, "environment", "recorder", "ground truth of step k"),
+    "field": Key("env/field", m.FieldSnapshot, "environment", "recorder", "the concentration field"),
+    "diagnostics": Key("diagnostics", m.Diagnostic, "anyone", "recorder, plume-up", "an event worth knowing"),
+    "stats": Key("stats/{name}", m.Stats, "every participant", "recorder", "what it published, last"),
+    "errors": Key("analysis/errors", m.Errors, "recorder (derived)", "Foxglove", "the paper's two indices"),
+    "rejected": Key("rejected", None, "recorder (derived)", "-", "payloads that were not a valid message"),
+    "join": Key("clock/join", None, "coordinator (queryable)", "anyone joining",
+                "Hello in, Welcome (with the scenario) out"),
+    "status": Key("env/status", None, "environment (queryable)", "coordinator",
+                  "the step it collects and whose commands it waits for"),
+    "alive": Key("alive/{role}", None, "every process (liveliness token)", "coordinator, everyone",
+                 "while the process lives: alive/env, alive/robot/3, ..."),
+}
+
+_FIELD = re.compile(r"\{(\w+)\}")
+_NUMERIC = {"i", "j"}
+
+
+def _pattern(template: str) -> re.Pattern[str]:
+    parts = _FIELD.split(template)
+    out = []
+    for n, part in enumerate(parts):
+        if n % 2:
+            out.append(rf"(?P<{part}>[0-9]+)" if part in _NUMERIC else rf"(?P<{part}>[^/]+)")
+        else:
+            out.append(re.escape(part))
+    return re.compile("".join(out) + "$")
+
+
+_PATTERNS = {name: _pattern(k.template) for name, k in TABLE.items() if k.kind is not None}
+
+
+def check_prefix(prefix: str) -> str:
+    """A prefix is one or more plain chunks: no wildcards, no leading or trailing slash (ValueError)."""
+    if not prefix or any(ch in prefix for ch in "*$?#@") or prefix.startswith("/") or prefix.endswith("/") \
+            or "//" in prefix:
+        raise ValueError(f"bad key prefix {prefix!r}: plain chunks like 'plume' or 'lab/run-7'")
+    return prefix
+
+
 class Keys:
+    """The keys of one run: ``keys("sensors", i=3)`` -> ``plume/robot/3/in/sensors``."""
+
     def __init__(self, prefix: str = DEFAULT_PREFIX) -> None:
-        if not prefix or any(ch in prefix for ch in "*$?#") or prefix.startswith("/") or prefix.endswith("/"):
-            raise ValueError(f"bad key prefix {prefix!r}")
-        self.prefix = prefix
+        self.prefix = check_prefix(prefix)
 
-    # coordinator
-    @property
-    def tick(self) -> str:
-        return f"{self.prefix}/clock/tick"
+    def __call__(self, name: str, **fields: object) -> str:
+        return f"{self.prefix}/{TABLE[name].template.format(**fields)}"
 
-    @property
-    def topology(self) -> str:
-        return f"{self.prefix}/clock/topology"
+    def any(self, name: str, **fields: object) -> str:
+        """The key expression of every key of `name` (fields not given become `*`): ``robot/*/in/sensors``."""
+        template = TABLE[name].template
+        for f in _FIELD.findall(template):
+            fields.setdefault(f, "*")
+        return f"{self.prefix}/{template.format(**fields)}"
 
-    @property
-    def stop(self) -> str:
-        return f"{self.prefix}/clock/stop"
+    def inbox(self, who: str, i: int | None = None) -> str:
+        """What a process subscribes to for its steps: ``env/in/**``, ``clock/in/**``, ``robot/3/in/**``."""
+        return f"{self.prefix}/{who if i is None else f'{who}/{i}'}/in/**"
 
-    # environment
-    @property
-    def env_done(self) -> str:
-        return f"{self.prefix}/env/done"
-
-    @property
-    def env_status(self) -> str:
-        """Queryable of the environment: the step it is collecting and the robots it still waits for."""
-        return f"{self.prefix}/env/status"
-
-    @property
-    def truth(self) -> str:
-        return f"{self.prefix}/env/truth"
-
-    @property
-    def field(self) -> str:
-        """FieldSnapshot messages."""
-        return f"{self.prefix}/env/field"
-
-    def sensors(self, i: int) -> str:
-        return f"{self.prefix}/robot/{i}/sensors"
-
-    # robots
-    def cmd(self, i: int) -> str:
-        return f"{self.prefix}/robot/{i}/cmd"
-
-    @property
-    def all_cmds(self) -> str:
-        return f"{self.prefix}/robot/*/cmd"
-
-    def to(self, sender: int, receiver: int) -> str:
-        return f"{self.prefix}/robot/{sender}/to/{receiver}"
-
-    def inbox(self, receiver: int) -> str:
-        """What robot `receiver` subscribes to for its neighbours' messages."""
-        return f"{self.prefix}/robot/*/to/{receiver}"
-
-    @property
-    def scenario(self) -> str:
-        """Queryable of the coordinator: the run's scenario as JSON (so a remote agent needs only --connect)."""
-        return f"{self.prefix}/clock/scenario"
-
-    # everyone
-    @property
-    def errors(self) -> str:
-        return f"{self.prefix}/analysis/errors"
-
-    @property
-    def diagnostics(self) -> str:
-        return f"{self.prefix}/diagnostics"
-
-    @property
-    def everything(self) -> str:
-        return f"{self.prefix}/**"
-
-    @property
-    def rejected(self) -> str:
-        """In recordings only: payloads that arrived on a key but were not a valid message of its type."""
-        return f"{self.prefix}/rejected"
-
-    def stats(self, source: str) -> str:
-        return f"{self.prefix}/stats/{source}"
-
-    def kind_of(self, key: str) -> type | None:
-        """The message type carried on a key, or None for a key that is not ours."""
-        if not key.startswith(self.prefix + "/"):
-            return None
-        parts = key[len(self.prefix) + 1:].split("/")
-        match parts:
-            case ["clock", "tick"]:
-                return m.Tick
-            case ["clock", "topology"]:
-                return m.Topology
-            case ["clock", "stop"]:
-                return m.Stop
-            case ["env", "done"]:
-                return m.EnvDone
-            case ["env", "truth"]:
-                return m.Truth
-            case ["env", "field"]:
-                return m.FieldSnapshot
-            case ["robot", i, "sensors"] if i.isdigit():
-                return m.Sensors
-            case ["robot", i, "cmd"] if i.isdigit():
-                return m.Command
-            case ["robot", i, "to", j] if i.isdigit() and j.isdigit():
-                return m.NeighbourMsg
-            case ["analysis", "errors"]:
-                return m.Errors
-            case ["diagnostics"]:
-                return m.Diagnostic
-            case ["stats", _]:
-                return m.Stats
-        return None
+    def wake(self, who: str, i: int | None = None) -> str:
+        """A key inside the inbox that only the process itself puts on (session-local): its wake-up call."""
+        return f"{self.prefix}/{who if i is None else f'{who}/{i}'}/in/wake"
 
     def alive(self, role: str, i: int | None = None) -> str:
         """Liveliness token of a process: role is env | coordinator | recorder | robot."""
-        return f"{self.prefix}/alive/{role}" + ("" if i is None else f"/{i}")
+        return self("alive", role=role if i is None else f"{role}/{i}")
 
     @property
     def alive_all(self) -> str:
         return f"{self.prefix}/alive/**"
 
-    def parse_robot(self, key: str) -> tuple[int, str, int | None]:
-        """'plume/robot/3/to/4' -> (3, 'to', 4); 'plume/robot/3/cmd' -> (3, 'cmd', None)."""
-        parts = key[len(self.prefix) + 1:].split("/")
-        if len(parts) < 3 or parts[0] != "robot":
-            raise ValueError(f"not a robot key: {key}")
-        i = int(parts[1])
-        if parts[2] == "to" and len(parts) == 4:
-            return i, "to", int(parts[3])
-        return i, parts[2], None
+    @property
+    def everything(self) -> str:
+        return f"{self.prefix}/**"
+
+    def match(self, key: str) -> tuple[str, dict[str, str]] | None:
+        """(table name, fields) of a concrete key with a message type, or None for a key that is not one."""
+        if not key.startswith(self.prefix + "/"):
+            return None
+        rest = key[len(self.prefix) + 1:]
+        for name, pat in _PATTERNS.items():
+            if (hit := pat.match(rest)) is not None:
+                return name, hit.groupdict()
+        return None
+
+    def kind_of(self, key: str) -> type | None:
+        """The message type carried on a key, or None for a key that is not ours."""
+        hit = self.match(key)
+        return None if hit is None else TABLE[hit[0]].kind
+
+    def robot_of(self, key: str) -> tuple[int, int | None] | None:
+        """(i, j) of a robot key: the robot the key is about (`{i}`), and the sender `{j}` of a neighbour key."""
+        hit = self.match(key)
+        if hit is None or "i" not in hit[1]:
+            return None
+        f = hit[1]
+        return int(f["i"]), (int(f["j"]) if "j" in f else None)

@@ -1,23 +1,39 @@
-"""Every message that crosses the bus: frozen msgspec structs, JSON on the wire.
+"""Every message that crosses the bus: frozen msgspec structs, JSON on the wire (protocol `PROTOCOL`).
 
-Each carries the step number `step` and the simulation time `t` (seconds) of the step it belongs to;
-a receiver never uses a message of another step in its place (DESIGN.md, "Determinism").
-Vectors are [x, y] in the world frame, metres and metres per second.
+Each carries the step number `step` and the simulation time `t` (seconds) of the step it belongs to; a
+receiver never uses a message of another step in its place (README, "Lock-step and determinism"). Vectors are
+`Vec2` objects ``{"x": ..., "y": ...}`` in the world frame, metres and metres per second: the JSON Schemas stay
+inside the subset a Foxglove-family viewer decodes (objects, numbers, arrays of scalars or of objects; no
+tuples, unions or nested arrays; `schemas.wire` checks it). The committed schemas of protocol 2 are in
+`schemas/wire/`; `PROTOCOL` goes up whenever a message's bytes change meaning.
 """
 
 from __future__ import annotations
 
+from typing import Any, Literal
+
 import msgspec
 
-Vec = tuple[float, float]
+PROTOCOL = 2
+"""Wire protocol version. 1: tuples as arrays, sender-named keys (the first plan); 2: this module."""
 
 
 class _Msg(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     pass
 
 
+class Vec2(_Msg):
+    """A world-frame vector or point."""
+
+    x: float
+    y: float
+
+
+Level = Literal["info", "warning", "error"]
+
+
 class Tick(_Msg):
-    """Coordinator -> all: start step `step`. The environment answers with sensors, then `EnvDone`."""
+    """Coordinator -> environment: start step `step`. The environment answers with sensors, then `EnvDone`."""
 
     step: int
     t: float
@@ -37,41 +53,43 @@ class Sensors(_Msg):
     step: int
     t: float
     id: int
-    x: Vec                 # position x_r
+    x: Vec2                # position x_r
     theta: float           # heading theta_r (rad)
     c: float               # concentration c_r
-    grad_c: Vec            # gradient of c at x_r
+    grad_c: Vec2           # gradient of c at x_r
     laplacian_c: float     # Laplacian of c at x_r
-    v: Vec                 # flow velocity v_r
+    v: Vec2                # flow velocity v_r
     epoch: int = 0         # the chain (Topology epoch) the environment is running this step with
 
 
 class Command(_Msg):
-    """Robot `id` -> environment: body-frame command for `step` (eq. 3), and what produced it."""
+    """Robot `id` -> environment: the body-frame command of `step` (eq. 2), and the controller's telemetry.
+
+    The environment uses `tau` and `r` only. `telemetry` is whatever the robot's controller reports (its
+    `Telemetry` struct, an object); it rides in the same put, so reporting costs no extra message.
+    """
 
     step: int
     t: float
     id: int
-    tau: Vec               # surge, sway (body frame), after saturation
-    r: float               # yaw rate (rad/s) of the heading law
-    u: Vec                 # world-frame velocity the law asked for, before saturation
-    saturated: bool        # |u| exceeded v_max and was scaled down
-    mode: str              # "track" | "climb" | "hold" (see services.agent.laws)
-    x_hat: Vec             # observer estimate after this step
-    k4: float              # tangential speed used this step
-    switched: bool = False # boundary robot running (18)
+    tau: Vec2              # surge, sway (body frame)
+    r: float               # yaw rate (rad/s)
+    telemetry: dict[str, Any] = {}
 
 
 class NeighbourMsg(_Msg):
-    """Robot `sender` -> robot `receiver`: what the receiver's law needs of the sender at `step`."""
+    """Robot `sender` -> robot `receiver`: the sender's controller's payload of step `step`.
+
+    `kind` names the payload's type (its schema title, e.g. ``plume.PaperPayload``): a receiver whose
+    controller speaks another kind still gets the message (the lock-step needs it) but not its payload.
+    """
 
     step: int
     t: float
     sender: int
     receiver: int
-    x_hat: Vec             # sender's observer estimate
-    a_grad_c: Vec          # A grad c at the sender (the printed law (19c) needs it)
-    boundary: bool         # the sender is a boundary robot
+    kind: str
+    payload: dict[str, Any]
 
 
 class Topology(_Msg):
@@ -103,7 +121,7 @@ class Truth(_Msg):
     step: int
     t: float
     ids: list[int]
-    x: list[Vec]
+    x: list[Vec2]
     theta: list[float]
     c: list[float]
     c0: float
@@ -128,12 +146,15 @@ class FieldSnapshot(_Msg):
 
 
 class Errors(_Msg):
-    """The paper's two indices at `step` (Section V.C), for plotting while replaying."""
+    """The paper's two indices at `step` (Section V.C), derived by the recorder for plotting.
+
+    `formation` is left out when fewer than three robots run (the index is then undefined).
+    """
 
     step: int
     t: float
     tracking: float
-    formation: float | None
+    formation: float | msgspec.UnsetType = msgspec.UNSET
 
 
 class Diagnostic(_Msg):
@@ -142,7 +163,7 @@ class Diagnostic(_Msg):
     step: int
     t: float
     source: str
-    level: str             # "info" | "warning" | "error"
+    level: Level
     event: str
     detail: str = ""
     wall: float = 0.0      # when it happened in real time (Unix seconds), to measure how fast faults are noticed
@@ -159,7 +180,52 @@ class Stats(_Msg):
     cpu_s: float = 0.0        # CPU seconds at the end
 
 
-ALL = (Tick, EnvDone, Sensors, Command, NeighbourMsg, Topology, Stop, Truth, FieldSnapshot, Errors, Diagnostic, Stats)
+class Hello(_Msg):
+    """A participant -> the coordinator's `join` queryable, once, before it declares its liveliness token.
+
+    A robot names its controller and the kinds and JSON Schemas of its payload and telemetry, so that a
+    recording can give each robot's channels their exact schemas (and a viewer can plot them). An empty
+    query (no payload) is only a ping: the reply's `protocol` alone.
+    """
+
+    protocol: int
+    name: str                      # "env", "recorder", "robot-3", ...
+    controller: str = ""           # robots: what they run (a built-in name, an entry point, a file or module)
+    payload_kind: str = ""         # robots: the schema title of their NeighbourMsg payloads
+    payload_schema: dict[str, Any] = {}
+    telemetry_schema: dict[str, Any] = {}
+
+
+class Welcome(_Msg):
+    """The coordinator's answer to a Hello: accepted or not (one line why), and the run's scenario."""
+
+    protocol: int
+    accepted: bool
+    reason: str = ""
+    scenario: dict[str, Any] = {}  # the whole scenario (schemas.scenario.Scenario as JSON)
+
+
+class Member(_Msg):
+    """One participant of a run, as it introduced itself (its Hello, without the protocol)."""
+
+    name: str
+    controller: str = ""
+    payload_kind: str = ""
+    payload_schema: dict[str, Any] = {}
+    telemetry_schema: dict[str, Any] = {}
+
+
+class Start(_Msg):
+    """Coordinator -> all, once, when every participant has joined and before Tick(0): who runs what."""
+
+    step: int
+    t: float
+    protocol: int
+    members: list[Member]
+
+
+ALL = (Tick, EnvDone, Sensors, Command, NeighbourMsg, Topology, Stop, Truth, FieldSnapshot, Errors, Diagnostic,
+       Stats, Hello, Welcome, Start)
 
 _encoder = msgspec.json.Encoder()
 
@@ -177,20 +243,6 @@ def decoder(kind: type) -> msgspec.json.Decoder:
     if d is None:
         d = _decoders[kind] = msgspec.json.Decoder(kind)
     return d
-
-
-def json_schema(kind: type) -> bytes:
-    """JSON Schema of a message type with its definition lifted to the root (MCAP needs an object)."""
-    s = msgspec.json.schema(kind)
-    defs = s.pop("$defs", {})
-    ref = s.get("$ref", "")
-    name = ref.rsplit("/", 1)[-1]
-    root = dict(defs.pop(name)) if name in defs else s
-    if defs:
-        root["$defs"] = defs
-    root["$schema"] = "https://json-schema.org/draft/2020-12/schema"
-    root["title"] = f"plume.{kind.__name__}"
-    return msgspec.json.encode(root)
 
 
 def schema_name(kind: type) -> str:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import msgspec
 from msgspec import Meta
@@ -115,14 +115,19 @@ class Deploy(_Conf):
 
 
 class Control(_Conf):
-    """Law and gains of Sections III-IV, named as in the paper."""
+    """The front c = c0 every controller tracks, and the paper method's gains (Sections III-IV), named as in the
+    paper; the switches below revert each of our departures from the printed method alone (README, "The
+    paper as printed and as it works"). `--controller paper-printed` sets them all to the printed forms."""
 
-    law: Literal["default", "paper"] = "default"
     c0: Positive = 0.1
     k4: float = 3.0            # patrol speed of robot 1 (robot n gets -k4); single robot: v_d
-    k3: Positive = 5.0         # fixed observer gain (law "paper")
-    k2: Positive = 1.0         # Remark 3 adaptive gain numerator (law "default")
+    k3: Positive = 5.0         # fixed observer gain (used when adaptive_k3 is off)
+    k2: Positive = 1.0         # Remark 3 adaptive gain numerator (ours: the paper gives no k2)
     adaptive_k3: bool = True   # Remark 3 on/off
+    k3_cap: bool = True        # ours: cap k3 at the deadbeat gain 1 / (dt |grad c|^2) of the Euler observer step
+    advection: Literal["derived", "printed"] = "derived"  # the sign of v . grad c in (7), (9), (12), (14)-(19)
+    boundary: Literal["attract", "printed"] = "attract"    # (18): the attracting sign, or as printed (repulsive)
+    follower: Literal["distance", "projection", "printed"] = "distance"  # (19c): see services.agent.laws
     k5: Positive = 5.0
     k6: Positive = 5.0
     k7: Positive = 20.0
@@ -135,10 +140,30 @@ class Control(_Conf):
 
 
 class Robots(_Conf):
+    """The team: how many, where they start, what they run and with which parameters.
+
+    `controller` is what every robot runs unless `controllers` names another for its id (a mixed team):
+    a built-in (`paper`, `paper-printed`, `arc`), an entry point of the `plume_cosim.controllers` group, or
+    `path/to/file.py:Class` / `module:Class` (`services.agent.controller.load`). `control` holds c0 and the
+    paper method's gains; `params` is a free table for a user's controller (decoded into its `Params`).
+    """
+
     count: Annotated[int, Meta(ge=0, le=10000)] = 0
     deploy: Deploy = Deploy()
+    controller: str = "paper"
+    controllers: dict[str, str] = {}
     control: Control = Control()
+    params: dict[str, Any] = {}
     noise: Noise = Noise()
+
+    def __post_init__(self) -> None:
+        for rid in self.controllers:
+            if not rid.isdigit() or not 1 <= int(rid) <= self.count:
+                raise ValueError(f"robots.controllers: {rid!r} is not a robot id 1..{self.count}")
+
+    def controller_of(self, rid: int) -> str:
+        """The controller robot `rid` runs."""
+        return self.controllers.get(str(rid), self.controller)
 
 
 class Clock(_Conf):
@@ -148,6 +173,7 @@ class Clock(_Conf):
     deadline: Positive = 5.0  # seconds of wall time a step may take before the coordinator names the late
     grace: Positive = 3.0     # further seconds before a silent robot is treated as lost
     field_every: Positive = 0.25  # simulated seconds between recorded field snapshots
+    real_time: NonNegative = 0.0  # 0: as fast as possible; F > 0: F simulated seconds per wall second (plume-up)
 
     def __post_init__(self) -> None:
         if self.t_end <= self.t_deploy:
@@ -160,9 +186,15 @@ class Clock(_Conf):
 
 
 class Scenario(_Conf):
+    """A run. `paper` and `ours` say where each value comes from: `paper` maps a field (dotted path) to where
+    the paper gives it, `ours` to why we chose it where the paper gives none; both travel with the scenario
+    into every recording's metadata."""
+
     name: str
     description: str = ""
     seed: int = 0
+    paper: dict[str, str] = {}
+    ours: dict[str, str] = {}
     domain: Domain = Domain()
     flow: Flow = Flow()
     plume: Plume = Plume()
@@ -189,7 +221,7 @@ class Scenario(_Conf):
                 raise ValueError(f"domain.{name} must be finite")
 
 
-BUILTIN = ("puff", "cavity-re100", "paper-single", "paper-multi")
+BUILTIN = ("puff", "cavity-re100", "paper-single", "paper-multi", "paper-lid")
 
 
 def _decode(data: bytes | str, origin: str) -> Scenario:
@@ -238,7 +270,7 @@ def parse_setting(text: str) -> tuple[str, object]:
     return path.strip(), parsed
 
 
-def with_overrides(sc: Scenario, *, robots: int | None = None, law: str | None = None,
+def with_overrides(sc: Scenario, *, robots: int | None = None, controller: str | None = None,
                    seed: int | None = None, t_end: float | None = None,
                    settings: dict[str, object] | None = None) -> Scenario:
     """Apply command-line overrides (named ones, then dotted FIELD=VALUE settings), re-validating the result."""
@@ -253,8 +285,9 @@ def with_overrides(sc: Scenario, *, robots: int | None = None, law: str | None =
         node[leaf] = value
     if robots is not None:
         raw["robots"]["count"] = robots
-    if law is not None:
-        raw["robots"]["control"]["law"] = law
+    if controller is not None:
+        raw["robots"]["controller"] = controller
+        raw["robots"]["controllers"] = {}
     if seed is not None:
         raw["seed"] = seed
     if t_end is not None:

@@ -11,26 +11,24 @@ from __future__ import annotations
 import msgspec
 
 from schemas import messages as m
-from schemas.keys import Keys
+from schemas.keys import TABLE, Keys
 
 
 def decode(keys: Keys, key: str, data: bytes) -> tuple[msgspec.Struct | None, str | None]:
     """(message, None) if acceptable, else (None, reason)."""
-    kind = keys.kind_of(key)
-    if kind is None:
+    hit = keys.match(key)
+    if hit is None:
         return None, f"no message type for key {key}"
+    name, fields = hit
+    kind = TABLE[name].kind
     try:
         msg = m.decoder(kind).decode(data)
     except msgspec.ValidationError as e:
         return None, f"invalid {kind.__name__} ({e})"
     except msgspec.DecodeError:
         return None, f"undecodable payload ({len(data)} bytes)"
-    if isinstance(msg, m.Sensors | m.Command):
-        rid, _, _ = keys.parse_robot(key)
-        if msg.id != rid:
-            return None, f"{kind.__name__} for robot {msg.id} on robot {rid}'s key"
-    elif isinstance(msg, m.NeighbourMsg):
-        sender, _, receiver = keys.parse_robot(key)
-        if (msg.sender, msg.receiver) != (sender, receiver):
-            return None, f"message {msg.sender}->{msg.receiver} on key {sender}->{receiver}"
+    if isinstance(msg, m.Sensors | m.Command) and msg.id != int(fields["i"]):
+        return None, f"{kind.__name__} for robot {msg.id} on robot {fields['i']}'s key"
+    if isinstance(msg, m.NeighbourMsg) and (msg.sender, msg.receiver) != (int(fields["j"]), int(fields["i"])):
+        return None, f"message {msg.sender}->{msg.receiver} on the key of {fields['j']}->{fields['i']}"
     return msg, None

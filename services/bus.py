@@ -1,21 +1,23 @@
-"""The one module that speaks Zenoh: sessions, counted blocking publishers, queued subscribers.
+"""The one module that speaks Zenoh: sessions, counted blocking publishers, one inbox per process.
 
-Every program takes the zenoh examples' flags: `--connect ENDPOINT`, `--listen ENDPOINT`, `--config FILE`
-(plume-up hands each process a file with its own credentials and the TLS CA: `services.acl`).
-Multicast scouting is always off: a run never depends on anything outside the endpoints it is given.
-Callbacks only put (key, bytes) on a queue; decoding and all work happen on the process's own thread.
+Configuration follows the zenoh examples (`examples/common/common.py`): a `--config FILE` is used as written,
+and only the flags that were given change it (`--mode`, `--connect`, `--listen`, `--cfg KEY:VALUE`); without a
+file, a process is a client of `tcp/127.0.0.1:7447` with multicast scouting and shared memory off (a run never
+depends on anything outside the endpoints it is given).
+
+Receiving. A process reads all its step traffic from ONE subscriber on its inbox (`<who>/in/**`) with a zenoh
+FIFO channel, on its own thread, blocking in `recv()` with the GIL released: no Python callback per sample (a
+callback handing samples to a queue cost 1.5 times the CPU and latency here). Rare events (a Stop, a Topology,
+a liveliness change, a signal, a timer) arrive through callbacks that `post` them and wake the inbox with a
+session-local put on its wake key, which never leaves the process.
 """
 
 from __future__ import annotations
 
-import argparse
-import functools
+import collections
 import json
-import os
-import queue
-import re
+import math
 import socket
-import sys
 import threading
 import time
 from collections import Counter
@@ -25,76 +27,57 @@ from pathlib import Path
 
 import zenoh
 
-from services.acl import INSECURE_WARNING
-from services.cli_common import BusError
+from services.errors import BusError
 
-_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/(\[[0-9a-fA-F:]+\]|[A-Za-z0-9_.\-]+):(\d{1,5})(#.*)?$")
-
-
-def check_endpoint(e: str) -> str:
-    """Validate a zenoh endpoint such as tcp/127.0.0.1:7447 (argparse type)."""
-    m = _ENDPOINT.match(e)
-    if not m or not 0 < int(m.group(3)) < 65536:
-        raise argparse.ArgumentTypeError(f"{e!r} is not an endpoint like tcp/127.0.0.1:7447")
-    return e
-
-
-def add_bus_args(p: argparse.ArgumentParser, default_connect: str | None = "tcp/127.0.0.1:7447") -> None:
-    g = p.add_argument_group("zenoh session (as in the zenoh examples)")
-    g.add_argument("--connect", "-e", action="append", type=check_endpoint, default=None, metavar="ENDPOINT",
-                   help=f"endpoint to connect to, repeatable (default {default_connect})")
-    g.add_argument("--listen", "-l", action="append", type=check_endpoint, default=None, metavar="ENDPOINT",
-                   help="endpoint to listen on, repeatable")
-    g.add_argument("--config", "-c", type=Path, default=None, metavar="FILE",
-                   help="a zenoh JSON5 configuration file; the flags above override it")
-    g.add_argument("--prefix", default="plume", help="key-expression prefix of the run (default plume)")
-    g.add_argument("--insecure", action="store_true",
-                   help="this run has no access control (plume-up --insecure passes it on): say so on stderr")
-    p.set_defaults(_default_connect=default_connect)
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+INBOX_CAPACITY = 4096  # samples a process's inbox holds before zenoh waits for it (back-pressure, never loss)
+SCHEMA_PREFIX = "plume."
 
 
 @dataclass(frozen=True)
 class BusParams:
-    mode: str = "client"
+    """How a process joins the bus. None / empty means "not given": the config file (or our default) holds."""
+
+    mode: str | None = None
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     config_file: Path | None = None
-    extra: tuple[tuple[str, str], ...] = ()  # (json5 path, json5 value), e.g. access control
+    cfg: tuple[tuple[str, str], ...] = ()    # (json5 path, json5 value) from --cfg KEY:VALUE
+    extra: tuple[tuple[str, str], ...] = ()  # the same, set by the program (access control of the router)
     insecure: bool = False  # the run has no access control: only a warning (credentials come with config_file)
 
-    @classmethod
-    def from_args(cls, a: argparse.Namespace, mode: str = "client") -> BusParams:
-        connect = a.connect if a.connect else ([a._default_connect] if a._default_connect else [])
-        return cls(mode=mode, connect=tuple(connect), listen=tuple(a.listen or ()), config_file=a.config,
-                   insecure=getattr(a, "insecure", False))
 
-    def to_cli(self) -> list[str]:
-        out: list[str] = []
-        for e in self.connect:
-            out += ["--connect", e]
-        for e in self.listen:
-            out += ["--listen", e]
-        if self.config_file:
-            out += ["--config", str(self.config_file)]
-        return [*out, "--insecure"] if self.insecure else out
+def _zenoh_error(e: Exception) -> str:
+    """Zenoh's own error, in one line (it appends the Rust source location)."""
+    text = " ".join(str(e).split())
+    return text.split(" at /", 1)[0]
 
 
 def make_config(p: BusParams) -> zenoh.Config:
-    if p.config_file is not None:
-        try:
+    """The session's configuration: the file as written (or our defaults), then only what the flags name."""
+    try:
+        if p.config_file is not None:
             conf = zenoh.Config.from_file(str(p.config_file))
-        except Exception as e:
-            raise BusError(f"zenoh config {p.config_file}: {e}") from None
-    else:
-        conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(p.mode))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if p.connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(p.connect)))
-    if p.listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(p.listen)))
-    for path, value in p.extra:
-        conf.insert_json5(path, value)
+        else:
+            conf = zenoh.Config()
+            conf.insert_json5("mode", json.dumps("client"))
+            conf.insert_json5("scouting/multicast/enabled", "false")
+            # shared memory wakes a zenoh thread 20 times a second in every process, idle or not: with 300
+            # processes on 2 cores that was a fifth of the machine; every link here is TCP or TLS
+            conf.insert_json5("transport/shared_memory/enabled", "false")
+            if not p.connect and p.mode in (None, "client"):
+                conf.insert_json5("connect/endpoints", json.dumps([DEFAULT_CONNECT]))
+        if p.mode is not None:
+            conf.insert_json5("mode", json.dumps(p.mode))
+        if p.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(p.connect)))
+        if p.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(p.listen)))
+        for path, value in (*p.cfg, *p.extra):
+            conf.insert_json5(path, value)
+    except zenoh.ZError as e:
+        where = f" {p.config_file}" if p.config_file else ""
+        raise BusError(f"zenoh config{where}: {_zenoh_error(e)}") from None
     return conf
 
 
@@ -120,12 +103,18 @@ class Counts:
     received: Counter = field(default_factory=Counter)
 
 
-class Publisher:
-    """A blocking, counted publisher on one key (control-plane traffic is never dropped)."""
+def encoding(schema: str) -> zenoh.Encoding:
+    """What every put is labelled with: JSON, and the schema name of its message type (plume.Sensors, ...)."""
+    return zenoh.Encoding.APPLICATION_JSON.with_schema(schema)
 
-    def __init__(self, session: zenoh.Session, key: str, counts: Counts) -> None:
+
+class Publisher:
+    """A blocking, reliable, counted publisher on one key (control-plane traffic is never dropped)."""
+
+    def __init__(self, session: zenoh.Session, key: str, counts: Counts, schema: str | None) -> None:
         self._pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                              reliability=zenoh.Reliability.RELIABLE)
+                                              reliability=zenoh.Reliability.RELIABLE,
+                                              encoding=encoding(schema) if schema else None)
         self.key = key
         self._counts = counts
 
@@ -137,21 +126,33 @@ class Publisher:
         self._pub.undeclare()
 
 
-PARENT_GONE = "@parent-gone"  # inbox key: the plume-up that started this process has died
+class _Timer:
+    """Wakes the inbox when the latest deadline asked for passes: one sleeping thread, no polling.
 
+    `arm(deadline)` is cheap when the deadline is later than the one the thread sleeps to (it only moves a
+    number); the thread then wakes at the old time, sees the new deadline and sleeps again.
+    """
 
-def _watch_parent(inbox: queue.Queue, pid: int) -> None:
-    """plume-up sets PLUME_PARENT_PID; if that process disappears, tell the node's loop to finish."""
-    while True:
-        time.sleep(0.5)
-        if os.getppid() != pid:
-            inbox.put((PARENT_GONE, b""))
-            return
+    def __init__(self, wake: Callable[[], None]) -> None:
+        self._wake, self._deadline, self._cond = wake, math.inf, threading.Condition()
+        threading.Thread(target=self._run, daemon=True, name="plume-timer").start()
 
+    def arm(self, deadline: float) -> None:
+        with self._cond:
+            earlier = deadline < self._deadline
+            self._deadline = deadline
+            if earlier:
+                self._cond.notify()
 
-@functools.cache  # once per process, however many sessions it opens
-def _warn_insecure() -> None:
-    print(INSECURE_WARNING, file=sys.stderr, flush=True)
+    def _run(self) -> None:
+        with self._cond:
+            while True:
+                left = self._deadline - time.monotonic()
+                if left <= 0:
+                    self._deadline = math.inf
+                    self._wake()
+                    continue
+                self._cond.wait(None if left == math.inf else left)
 
 
 class Node:
@@ -160,19 +161,19 @@ class Node:
     def __init__(self, params: BusParams) -> None:
         try:
             self.session = zenoh.open(make_config(params))
-        except Exception as e:
-            where = ", ".join(params.connect or params.listen) or "default endpoints"
+        except zenoh.ZError as e:
+            where = ", ".join(params.connect or params.listen) or (str(params.config_file or DEFAULT_CONNECT))
             hint = "" if params.mode == "router" else " (is the router up, and does it accept these credentials?)"
-            raise BusError(f"cannot open a zenoh session ({params.mode}, {where}): {e}{hint}") from None
-        if params.insecure:
-            _warn_insecure()
+            raise BusError(f"cannot open a zenoh session ({params.mode or 'client'}, {where}): "
+                           f"{_zenoh_error(e)}{hint}") from None
         self.counts = Counts()
-        self.inbox: queue.Queue = queue.Queue()
         self._pubs: dict[str, Publisher] = {}
         self._keep: list[object] = []
-        parent = os.environ.get("PLUME_PARENT_PID")
-        if params.mode != "router" and parent and parent.isdigit():
-            threading.Thread(target=_watch_parent, args=(self.inbox, int(parent)), daemon=True).start()
+        self._events: collections.deque[tuple[str, bytes]] = collections.deque()
+        self._inbox = None
+        self._wake_key = ""
+        self._wake_pub = None
+        self._timer: _Timer | None = None
 
     def __enter__(self) -> Node:
         return self
@@ -183,27 +184,69 @@ class Node:
     def close(self) -> None:
         if self.session is not None:
             self._keep.clear()
+            self._inbox = None
             self.session.close()
             self.session = None
 
-    def publisher(self, key: str) -> Publisher:
+    # -- publishing ------------------------------------------------------------------------------------
+    def publisher(self, key: str, schema: str | None = None) -> Publisher:
+        """The publisher of `key` (declared once; declare them before the run so step 0 costs no declaration)."""
         p = self._pubs.get(key)
         if p is None:
-            p = self._pubs[key] = Publisher(self.session, key, self.counts)
+            p = self._pubs[key] = Publisher(self.session, key, self.counts, schema)
         return p
 
-    def put(self, key: str, data: bytes) -> None:
-        self.publisher(key).put(data)
+    def put(self, key: str, data: bytes, schema: str | None = None) -> None:
+        self.publisher(key, schema).put(data)
 
-    def subscribe(self, key: str, to: queue.Queue | None = None) -> None:
-        """Deliver (key, payload bytes) of every sample on `key` to a queue (default: self.inbox)."""
-        q = self.inbox if to is None else to
+    # -- receiving -------------------------------------------------------------------------------------
+    def listen(self, inbox: str, wake: str) -> None:
+        """Declare the process's one step-traffic subscriber on `inbox`; `wake` is a key inside it."""
+        self._inbox = self.session.declare_subscriber(inbox, zenoh.handlers.FifoChannel(INBOX_CAPACITY))
+        self._wake_key = wake
+        self._wake_pub = self.session.declare_publisher(wake, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        self._timer = _Timer(self._wake)
+
+    def _wake(self) -> None:
+        if self._wake_pub is not None:
+            self._wake_pub.put(b"")
+
+    def pending_event(self) -> str | None:
+        """The key of the next posted event, without taking it (None if there is none)."""
+        return self._events[0][0] if self._events else None
+
+    def post(self, key: str, data: bytes = b"") -> None:
+        """Hand an event to the node's thread (from any thread): `recv` returns it before the inbox's samples."""
+        self._events.append((key, data))
+        self._wake()
+
+    def recv(self, timeout: float | None = None) -> tuple[str, bytes] | None:
+        """The next event or sample (key, payload); None when `timeout` seconds pass without one."""
+        deadline = math.inf if timeout is None else time.monotonic() + timeout
+        if self._timer is not None and timeout is not None:
+            self._timer.arm(deadline)
+        while True:
+            if self._events:
+                return self._events.popleft()
+            if self._inbox is None:
+                raise RuntimeError("Node.recv before Node.listen")
+            s = self._inbox.recv()
+            key = str(s.key_expr)
+            if key == self._wake_key:
+                if not self._events and time.monotonic() >= deadline:
+                    return None
+                continue
+            self.counts.received[key] += 1
+            return key, s.payload.to_bytes()
+
+    def subscribe(self, key: str) -> None:
+        """Rare traffic outside the inbox (a Stop, a Topology): each sample is posted as an event."""
         counts = self.counts.received
 
         def on_sample(s: zenoh.Sample) -> None:
             k = str(s.key_expr)
             counts[k] += 1
-            q.put((k, s.payload.to_bytes()))
+            self.post(k, s.payload.to_bytes())
 
         self._keep.append(self.session.declare_subscriber(key, on_sample))
 
@@ -219,16 +262,17 @@ class Node:
 
         self._keep.append(self.session.liveliness().declare_subscriber(key, cb, history=True))
 
-    def serve(self, key: str, reply: Callable[[], bytes]) -> None:
-        """Answer queries on `key` with reply()."""
+    def serve(self, key: str, reply: Callable[[bytes], bytes]) -> None:
+        """Answer queries on `key` with reply(query payload)."""
 
         def cb(q: zenoh.Query) -> None:
-            q.reply(key, reply())
+            payload = q.payload.to_bytes() if q.payload is not None else b""
+            q.reply(key, reply(payload))
 
         self._keep.append(self.session.declare_queryable(key, cb))
 
-    def query(self, key: str, timeout: float) -> bytes | None:
-        for r in self.session.get(key, timeout=timeout):
+    def query(self, key: str, timeout: float, payload: bytes | None = None) -> bytes | None:
+        for r in self.session.get(key, payload=payload, timeout=timeout):
             if r.ok is not None:
                 return r.ok.payload.to_bytes()
         return None
@@ -237,6 +281,10 @@ class Node:
 def open_router(listen: list[str], extra: tuple[tuple[str, str], ...] = ()) -> Node:
     """The embedded router: a session in router mode that listens on `listen`; `extra` may hold access control
     (`services.acl.Access.router`). With RUST_LOG set (e.g. zenoh::net::routing::interceptor=trace), zenoh logs
-    to stdout: that is where the router names each access it denies (user, message kind, key)."""
-    zenoh.try_init_log_from_env()
+    to stderr: that is where the router names each access it denies (user, message kind, key)."""
     return Node(BusParams(mode="router", listen=tuple(listen), extra=extra))
+
+
+def init_logging() -> None:
+    """Zenoh's own log, from RUST_LOG (every process: the router, robots, the environment, ...)."""
+    zenoh.try_init_log_from_env()

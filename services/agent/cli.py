@@ -2,26 +2,25 @@
 
 from __future__ import annotations
 
-from services.cli_common import Parser, UsageError, guarded, positive_int
+from services.cli import Parser, add_node_args, bus_params, controller_arg, guarded, positive_int, scenario_resolver
 
 
 def main(argv: list[str] | None = None) -> int:
-    from services.agent import node  # noqa: PLC0415
-    from services.bus import BusParams  # noqa: PLC0415
-    from services.nodes_cli import add_node_args, resolve_scenario  # noqa: PLC0415
+    from services.node import block_signals, setup_logging  # noqa: PLC0415
 
-    p = Parser(prog="plume-agent", description="One robot: its observer and control law, fed by its own sensors "
-                                               "and its neighbours' messages; publishes its command and its "
-                                               "messages to its neighbours.")
+    block_signals()
+    setup_logging()
+    p = Parser(prog="plume-agent", description="One robot: its controller, fed by its own sensors and its "
+                                               "neighbours' payloads; publishes its command and its payloads to "
+                                               "its neighbours.")
     p.add_argument("--id", "-i", type=positive_int, required=True, metavar="I", help="robot id, 1..N")
     add_node_args(p)
     a = p.parse_args(argv)
 
     def body() -> int:
-        params = BusParams.from_args(a)
-        sc = resolve_scenario(a, params)
-        if a.id > sc.robots.count:
-            raise UsageError(f"--id {a.id}: the scenario has robots 1..{sc.robots.count}")
-        return node.run(sc, a.id, params, a.prefix)
+        from services.agent import node  # noqa: PLC0415
+        params = bus_params(a)
+        resolve = scenario_resolver(a, robot_id=a.id)
+        return node.run(None, a.id, params, a.prefix, a.wait, controller=controller_arg(a), resolve=resolve)
 
     return guarded(body)

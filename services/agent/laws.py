@@ -28,8 +28,9 @@ A.setflags(write=False)
 TINY_U = 1e-9
 """Below this speed (m/s) the heading law holds the heading: atan2 of a null vector means nothing."""
 
-Law = Literal["default", "paper"]
 Advection = Literal["derived", "printed"]
+Boundary = Literal["attract", "printed"]
+Follower = Literal["distance", "projection", "printed"]
 
 
 def tangent(grad_c: np.ndarray) -> np.ndarray:
@@ -76,17 +77,19 @@ def k3_limit(grad_c: np.ndarray, dt: float) -> float:
     return 1.0 / (dt * float(grad_c @ grad_c))
 
 
-def k3_adaptive(innov: float, grad_c: np.ndarray, k2: float, dt: float) -> float:
+def k3_adaptive(innov: float, grad_c: np.ndarray, k2: float, dt: float, cap: bool = True) -> float:
     """Adaptive observer gain of Remark 3, guarded: ``k3 = min(k2 / |innov grad_c|, 1 / (dt |grad_c|^2))``.
 
-    Unguarded, the correction term ``-k3 grad_c innov`` of (15) has constant length k2 (x_hat moves towards
-    the front at speed k2) and k3 is infinite on the front, where innov = 0. The cap `k3_limit` takes over
-    once ``|innov| < dt k2 |grad_c|``: there the step is deadbeat instead of chattering across the front,
-    and the denominator is never divided by when it vanishes.
+    Unguarded (`cap=False`, as printed), the correction term ``-k3 grad_c innov`` of (15) has constant length
+    k2 (x_hat moves towards the front at speed k2) and k3 is infinite on the front, where innov = 0 (there
+    the term vanishes whatever k3, so 0 is returned). The cap `k3_limit` (ours) takes over once
+    ``|innov| < dt k2 |grad_c|``: there the step is deadbeat instead of chattering across the front.
     """
-    cap = k3_limit(grad_c, dt)
     denom = abs(innov) * math.hypot(grad_c[0], grad_c[1])
-    return cap if k2 >= cap * denom else k2 / denom
+    if not cap:
+        return k2 / denom if denom > 0.0 else 0.0
+    limit = k3_limit(grad_c, dt)
+    return limit if k2 >= limit * denom else k2 / denom
 
 
 def observer(x_r: np.ndarray, c_r: float, grad_c: np.ndarray, laplacian_c: float, v: np.ndarray,
@@ -125,28 +128,29 @@ def track(x_r: np.ndarray, c_r: float, grad_c: np.ndarray, laplacian_c: float, v
 
 
 def k4_boundary(x_hat_i: np.ndarray, x_hat_other: np.ndarray, grad_c: np.ndarray, k7: float,
-                law: Law = "default") -> float:
+                boundary: Boundary = "attract") -> float:
     """Tangential speed of a boundary robot after the switch, (18).
 
-    ``paper``:   ``k4_i = k7 |d| sign(d^T A grad_c)``, d = x_hat_i - x_hat_other, as printed: moving along
+    ``printed``: ``k4_i = k7 |d| sign(d^T A grad_c)``, d = x_hat_i - x_hat_other, as printed: moving along
     +A grad_c when the partner is behind, it pushes the two boundary robots apart.
-    ``default``: the opposite sign, ``k4_i = -k7 |d| sign(d^T A grad_c)``: the pair closes at 2 k7 |d| and
+    ``attract``: the opposite sign, ``k4_i = -k7 |d| sign(d^T A grad_c)``: the pair closes at 2 k7 |d| and
     stays together, as the text around (18) describes ("stop patrolling and stay together").
     The paper evaluates grad_c at x_hat_i, which the robot cannot measure; as in (15) it is taken at x_r.
     """
     d = x_hat_i - x_hat_other
     k4 = k7 * math.hypot(d[0], d[1]) * float(np.sign(d @ (A @ grad_c)))
-    return k4 if law == "paper" else -k4
+    return k4 if boundary == "printed" else -k4
 
 
 def k4_follower(x_hat_prev: np.ndarray, a_grad_c_prev: np.ndarray, x_hat_i: np.ndarray,
                 grad_c: np.ndarray, x_hat_next: np.ndarray, a_grad_c_next: np.ndarray, k5: float,
-                law: Law = "default") -> float:
+                follower: Follower = "distance") -> float:
     """Tangential speed of follower i from its chain neighbours i-1 and i+1, (19c).
 
-    ``paper``:   ``k5 (x_hat_{i-1}^T A grad_c_{i-1} + x_hat_{i+1}^T A grad_c_{i+1} - 2 x_hat_i^T A grad_c_i)
+    ``printed``:  ``k5 (x_hat_{i-1}^T A grad_c_{i-1} + x_hat_{i+1}^T A grad_c_{i+1} - 2 x_hat_i^T A grad_c_i)
     / |A grad_c_i|`` as printed. It projects absolute positions, so it depends on where the origin is.
-    ``default``: ``k5 (sgn(d_prev^T t_i) |d_prev| + sgn(d_next^T t_i) |d_next|)``, d = x_hat_neighbour - x_hat_i,
+    ``projection``: ``k5 (d_prev + d_next)^T t_i``, the neighbours' relative displacements on the unit tangent.
+    ``distance``: ``k5 (sgn(d_prev^T t_i) |d_prev| + sgn(d_next^T t_i) |d_next|)``, d = x_hat_neighbour - x_hat_i,
     t_i = A grad_c_i / |A grad_c_i|: the robot moves along its tangent towards the farther neighbour, by the
     difference of the two distances. It does not see the origin (`a_grad_c_*` are then unused), and on a
     straight front it equals the neighbours' relative displacements projected on the tangent,
@@ -155,12 +159,14 @@ def k4_follower(x_hat_prev: np.ndarray, a_grad_c_prev: np.ndarray, x_hat_i: np.n
     curvature kappa changes (L the spacing: 0.6 m for 10 robots here); the distances themselves settle
     where the paper's formation error is zero.
     """
-    if law == "paper":
+    if follower == "printed":
         a_i = A @ grad_c
         s = x_hat_prev @ a_grad_c_prev + x_hat_next @ a_grad_c_next - 2.0 * (x_hat_i @ a_i)
         return k5 * float(s) / math.hypot(a_i[0], a_i[1])
     t = tangent(grad_c)
     d_prev, d_next = x_hat_prev - x_hat_i, x_hat_next - x_hat_i
+    if follower == "projection":
+        return k5 * float((d_prev + d_next) @ t)
     return k5 * (math.copysign(math.hypot(*d_prev), float(d_prev @ t))
                  + math.copysign(math.hypot(*d_next), float(d_next @ t)))
 

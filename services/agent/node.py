@@ -1,27 +1,27 @@
-"""One robot on the bus: its own sensors and its neighbours' messages in, its command and messages out.
+"""One robot on the bus: its own sensors and its neighbours' payloads in, its command and payloads out.
 
-Robot i subscribes only to robot/i/sensors, robot/*/to/i and the clock's topology and stop keys; it
-publishes only robot/i/cmd and robot/i/to/j for its current neighbours j. Step k is computed from
-Sensors(k) and exactly the neighbour messages of step k-1 the law expects, with the chain (Topology epoch)
-the environment ran step k with. Anything else waits, or is refused, counted and logged: a message that
-cannot be decoded, of the wrong type, with non-finite numbers or a position outside the domain, of a step
-that cannot be the next, a duplicate, or from a robot that is not a neighbour.
+Robot i reads its inbox `robot/i/in/**` (its Sensors from the environment, and `robot/i/in/from/j` from its
+neighbours j) and the clock's topology and stop keys; it publishes only `env/in/cmd/i` and
+`robot/j/in/from/i` for its current neighbours j. Step k is computed from Sensors(k) and exactly the neighbour
+messages of step k-1 its chain expects, with the chain (Topology epoch) the environment ran step k with.
+Anything else waits, or is refused, counted and logged: a message that cannot be decoded, of the wrong type,
+with non-finite numbers or a position outside the domain, of a step that cannot be the next, a duplicate, or
+from a robot that is not a neighbour. A controller that fails ends the process (exit 3) with one line naming
+the robot, the step and the error; the coordinator then heals the chain over it or aborts the run.
 """
 
 from __future__ import annotations
 
-import queue
+import msgspec
 
 from schemas import messages as m
 from schemas.keys import Keys
 from schemas.scenario import Domain, Scenario
-from schemas.validate import decode
-from services.agent.model import AgentModel
-from services.bus import PARENT_GONE, BusParams, Node
-from services.runtime import Reporter
-
-WAIT_LOG_S = 2.0
-COORDINATOR_LOST = "@coordinator-lost"
+from services.agent.controller import Spec, load
+from services.agent.robot import ControllerFault, Robot
+from services.bus import BusParams, Node
+from services.errors import EXIT_FAILED
+from services.node import WAIT_LOG_S, Reporter, handle_signals, join, serve_forever, watch_coordinator
 
 
 class Mailbox:
@@ -32,7 +32,7 @@ class Mailbox:
         self.sensors: dict[int, m.Sensors] = {}
         self.neigh: dict[int, dict[int, m.NeighbourMsg]] = {}
 
-    def offer(self, msg: m.Sensors | m.NeighbourMsg, next_step: int, model: AgentModel) -> str | None:
+    def offer(self, msg: m.Sensors | m.NeighbourMsg, next_step: int, robot: Robot) -> str | None:
         """Keep msg if it can be used; else say why not.
 
         Sensors of step k come only after this robot's command of step k - 1 (the environment needs it), so
@@ -44,13 +44,13 @@ class Mailbox:
                 return f"sensors of step {msg.step} while at step {next_step}"
             if msg.step in self.sensors:
                 return f"duplicate sensors of step {msg.step}"
-            if not self.domain.contains(msg.x):
-                return f"sensors at {list(msg.x)}, outside the domain"
+            if not self.domain.contains((msg.x.x, msg.x.y)):
+                return f"sensors at ({msg.x.x}, {msg.x.y}), outside the domain"
             self.sensors[msg.step] = msg
             return None
         if msg.step not in (next_step - 1, next_step):
             return f"neighbour message of step {msg.step} while at step {next_step}"
-        if not 1 <= msg.sender <= self.robots or msg.sender == model.robot_id:
+        if not 1 <= msg.sender <= self.robots or msg.sender == robot.robot_id:
             return f"message from robot {msg.sender}, which is not a robot of this run"
         box = self.neigh.setdefault(msg.step, {})
         if msg.sender in box:
@@ -58,81 +58,119 @@ class Mailbox:
         box[msg.sender] = msg
         return None
 
-    def ready(self, k: int, model: AgentModel, epoch: int) -> bool:
+    def ready(self, k: int, robot: Robot, epoch: int) -> bool:
         s = self.sensors.get(k)
-        return s is not None and s.epoch <= epoch and model.expects(k) <= self.neigh.get(k - 1, {}).keys()
+        return s is not None and s.epoch <= epoch and robot.expects(k) <= self.neigh.get(k - 1, {}).keys()
 
-    def take(self, k: int, model: AgentModel) -> tuple[m.Sensors, dict[int, m.NeighbourMsg], list[m.NeighbourMsg]]:
+    def take(self, k: int, robot: Robot) -> tuple[m.Sensors, dict[int, m.NeighbourMsg], list[m.NeighbourMsg]]:
         """Step k's inputs, and the messages of step k - 1 from robots that are not neighbours (to refuse)."""
         box = self.neigh.pop(k - 1, {})
-        want = model.expects(k)
-        strangers = [msg for i, msg in box.items() if i not in want and i not in model.neighbours_at(k - 1)]
+        want = robot.expects(k)
+        strangers = [msg for i, msg in box.items() if i not in want and i not in robot.neighbours_at(k - 1)]
         return self.sensors.pop(k), {i: box[i] for i in want}, strangers
 
-    def missing(self, k: int, model: AgentModel, epoch: int) -> list[str]:
+    def missing(self, k: int, robot: Robot, epoch: int) -> list[str]:
         s = self.sensors.get(k)
         out = ["its sensors"] if s is None else [f"the chain of epoch {s.epoch}"] if s.epoch > epoch else []
         have = self.neigh.get(k - 1, {})
-        out += [f"robot {i}'s message of step {k - 1}" for i in sorted(model.expects(k)) if i not in have]
+        out += [f"robot {i}'s message of step {k - 1}" for i in sorted(robot.expects(k)) if i not in have]
         return out
 
 
-def run(sc: Scenario, rid: int, params: BusParams, prefix: str = "plume") -> int:
+class RobotNode:
+    """The participant: takes messages into the mailbox, steps the robot when its inputs are complete."""
+
+    def __init__(self, sc: Scenario, robot: Robot, node: Node, keys: Keys, rep: Reporter) -> None:
+        self.sc, self.robot, self.node, self.keys, self.rep = sc, robot, node, keys, rep
+        self.rid = robot.robot_id
+        self.box, self.k, self.epoch = Mailbox(sc.domain, sc.robots.count), 0, 0
+        self.fault: str | None = None
+        self.cmd_pub = node.publisher(keys("cmd", i=self.rid), m.schema_name(m.Command))
+        for j in robot.neighbours:
+            self._neighbour_pub(j)
+
+    def _neighbour_pub(self, j: int):
+        return self.node.publisher(self.keys("neighbour", i=j, j=self.rid), m.schema_name(m.NeighbourMsg))
+
+    def step_time(self) -> tuple[int, float]:
+        return self.k, self.sc.clock.t_deploy + self.k * self.sc.clock.dt
+
+    def timeout(self) -> float:
+        return WAIT_LOG_S
+
+    def idle(self) -> None:
+        if self.k < self.sc.clock.steps:
+            self.rep.log.info("step %d: waiting for %s", self.k, ", ".join(self.box.missing(self.k, self.robot,
+                                                                                            self.epoch)))
+
+    def on(self, key: str, msg: msgspec.Struct) -> bool:
+        if isinstance(msg, m.Topology):
+            if msg.epoch <= self.epoch:
+                return True
+            if self.rid not in msg.ids:
+                self.rep.log.info("dropped from the chain at step %d (epoch %d): leaving", msg.step, msg.epoch)
+                return False
+            self.robot.set_topology(msg.ids, msg.step)
+            self.epoch = msg.epoch
+        elif not isinstance(msg, m.Sensors | m.NeighbourMsg):
+            self.rep.reject(*self.step_time(), key, f"{type(msg).__name__} is not for a robot")
+            return True
+        elif why := self.box.offer(msg, self.k, self.robot):
+            self.rep.reject(self.k, msg.t, key, why)
+            return True
+        while self.box.ready(self.k, self.robot, self.epoch):
+            if not self._step():
+                return False
+        return True
+
+    def _step(self) -> bool:
+        sensors, inbox, strangers = self.box.take(self.k, self.robot)
+        for s in strangers:
+            self.rep.reject(*self.step_time(), self.keys("neighbour", i=self.rid, j=s.sender),
+                            f"message from robot {s.sender}, which is not a neighbour at step {s.step}")
+        try:
+            cmd, outs = self.robot.step(sensors, inbox)
+        except ControllerFault as e:
+            self.fault = str(e)
+            self.rep.diag(sensors.step, sensors.t, "error", "controller failed", self.fault)
+            return False
+        for out in outs:  # neighbours first: once the environment has our command, they have these
+            self._neighbour_pub(out.receiver).put(m.encode(out))
+        self.cmd_pub.put(m.encode(cmd))
+        self.k += 1
+        return True
+
+
+def hello(name: str, spec: Spec | None = None) -> m.Hello:
+    if spec is None:
+        return m.Hello(protocol=m.PROTOCOL, name=name)
+    pay, tel = spec.schemas()
+    return m.Hello(protocol=m.PROTOCOL, name=name, controller=spec.name, payload_kind=spec.payload_kind,
+                   payload_schema=pay, telemetry_schema=tel)
+
+
+def run(sc: Scenario | None, rid: int, params: BusParams, prefix: str = "plume", wait: float = 120.0,
+        controller: str | None = None, resolve=None) -> int:
+    """Robot `rid` of the run. Without `sc` the scenario comes from the coordinator's Welcome (`resolve`
+    turns it into the run's Scenario, checking it against a --scenario given)."""
     keys = Keys(prefix)
-    model = AgentModel(rid, sc.robots.control, sc.clock.dt, sc.plume.k)
-    model.set_topology(list(range(1, sc.robots.count + 1)), 0)
-    steps = sc.clock.steps
+    name = f"robot-{rid}"
     with Node(params) as node:
-        rep = Reporter(node, keys, f"robot-{rid}")
-        for k in (keys.sensors(rid), keys.inbox(rid), keys.topology, keys.stop):
-            node.subscribe(k)
-        node.watch_liveliness(keys.alive("coordinator"),
-                              lambda _k, alive: None if alive else node.inbox.put((COORDINATOR_LOST, b"")))
+        handle_signals(node)
+        welcome = join(node, keys, hello(name), wait)
+        sc = resolve(welcome) if resolve is not None else sc
+        spec = load(controller or sc.robots.controller_of(rid))
+        robot = Robot(rid, spec, spec.make(rid, sc.robots, sc.plume.k, sc.clock.dt))
+        robot.set_topology(list(range(1, sc.robots.count + 1)), 0)
+        join(node, keys, hello(name, spec), wait)
+        rep = Reporter(node, keys, name)
+        part = RobotNode(sc, robot, node, keys, rep)
+        node.listen(keys.inbox("robot", rid), keys.wake("robot", rid))
+        for k in ("topology", "stop"):
+            node.subscribe(keys(k))
+        watch_coordinator(node, keys)
         node.token(keys.alive("robot", rid))
         rep.ready()
-        box, k, epoch = Mailbox(sc.domain, sc.robots.count), 0, 0
-        while True:
-            try:
-                key, data = node.inbox.get(timeout=WAIT_LOG_S)
-            except queue.Empty:
-                if k < steps:
-                    rep.log(f"step {k}: waiting for {', '.join(box.missing(k, model, epoch))}")
-                continue
-            if key == PARENT_GONE:
-                break
-            if key == COORDINATOR_LOST:
-                rep.log("the coordinator is gone: stopping")
-                break
-            msg, why = decode(keys, key, data)
-            t_k = sc.clock.t_deploy + k * sc.clock.dt
-            if msg is None:
-                rep.reject(k, t_k, key, why)
-                continue
-            if isinstance(msg, m.Stop):
-                break
-            if isinstance(msg, m.Topology):
-                if msg.epoch <= epoch:
-                    continue
-                if rid not in msg.ids:
-                    rep.log(f"dropped from the chain at step {msg.step} (epoch {msg.epoch}): leaving")
-                    break
-                model.set_topology(msg.ids, msg.step)
-                epoch = msg.epoch
-            elif not isinstance(msg, m.Sensors | m.NeighbourMsg):
-                rep.reject(k, t_k, key, f"{type(msg).__name__} is not for a robot")
-                continue
-            elif why := box.offer(msg, k, model):
-                rep.reject(k, msg.t, key, why)
-                continue
-            while box.ready(k, model, epoch):
-                sensors, inbox, strangers = box.take(k, model)
-                for s in strangers:
-                    rep.reject(k, t_k, keys.to(s.sender, rid), f"message from robot {s.sender}, which is not a "
-                                                               f"neighbour at step {s.step}")
-                cmd, outs = model.step(sensors, inbox)
-                for out in outs:  # neighbours first: once the environment has our command, they have these
-                    node.put(keys.to(rid, out.receiver), m.encode(out))
-                node.put(keys.cmd(rid), m.encode(cmd))
-                k += 1
+        serve_forever(node, keys, rep, part)
         rep.publish_stats()
-    return 0
+    return EXIT_FAILED if part.fault else 0

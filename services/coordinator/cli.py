@@ -4,16 +4,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from services.cli_common import Parser, UsageError, guarded, positive_float, scenario_from_json
+from services.cli import Parser, guarded, positive_float, scenario_from_json
+from services.errors import UsageError
 
 
 def coordinator_main(argv: list[str] | None = None) -> int:
-    from services.bus import BusParams, add_bus_args  # noqa: PLC0415
-    from services.cli_common import add_scenario_args, scenario_from_args  # noqa: PLC0415
-    from services.coordinator import node  # noqa: PLC0415
+    from services.cli import add_bus_args, add_scenario_args, bus_params, scenario_from_args  # noqa: PLC0415
+    from services.node import block_signals, setup_logging  # noqa: PLC0415
 
-    p = Parser(prog="plume-coordinator", description="The lock-step clock: waits for the environment, the "
-                                                     "recorder and every robot, ticks each step, names the late.")
+    block_signals()
+    setup_logging()
+    p = Parser(prog="plume-coordinator", description="The lock-step clock: admits the environment, the recorder "
+                                                     "and every robot, ticks each step, names the late.")
     add_scenario_args(p)
     p.add_argument("--scenario-json", type=Path, default=None, metavar="FILE",
                    help="the whole scenario as JSON (what plume-up passes); instead of --scenario")
@@ -26,6 +28,8 @@ def coordinator_main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
 
     def body() -> int:
+        from services.coordinator import node  # noqa: PLC0415
+
         if a.scenario_json is not None:
             try:
                 sc = scenario_from_json(a.scenario_json.read_bytes())
@@ -35,7 +39,7 @@ def coordinator_main(argv: list[str] | None = None) -> int:
             sc = scenario_from_args(a)
         else:
             raise UsageError("give --scenario NAME|FILE (or --scenario-json FILE)")
-        return node.run(sc, BusParams.from_args(a), a.prefix, a.startup_timeout, recorder=not a.no_recorder,
+        return node.run(sc, bus_params(a), a.prefix, a.startup_timeout, recorder=not a.no_recorder,
                         on_robot_loss=a.on_robot_loss)
 
     return guarded(body)

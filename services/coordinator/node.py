@@ -1,18 +1,24 @@
-"""The lock-step clock: waits for every participant, ticks step by step, names the late, ends the run.
+"""The lock-step clock: admits every participant, ticks step by step, names the late, ends the run.
 
-Tick k goes out only after EnvDone(k). Each step has a wall-clock deadline (`clock.deadline`): when it passes,
-the coordinator asks the environment whose command is missing and names them; a robot still silent after a
-further `clock.grace` seconds (a frozen process), or whose liveliness token disappears (a dead one, noticed
-within milliseconds), is lost. Then the policy decides:
+Joining: each participant asks the `join` queryable with a Hello (protocol version, name, and for a robot its
+controller with its payload and telemetry schemas) and gets a Welcome with the scenario, or a one-line refusal
+naming both protocol versions. Once every participant has joined and holds its liveliness token, the
+coordinator publishes Start (who runs what) and Tick(0).
+
+Tick k goes out only after EnvDone(k - 1) (and, with `clock.real_time` F > 0, not before k dt / F seconds of wall
+time from the start; a step that cannot keep that pace is a diagnostic, at most one a second). Each step has a
+wall-clock deadline (`clock.deadline`; the first step's grows with the team, as every participant's first
+messages are routed then): when it passes, the coordinator asks the environment whose command is missing and
+names them; a robot still silent after a further `clock.grace` seconds (a frozen process), or whose liveliness
+token disappears (a dead one, noticed within milliseconds), is lost. Then the policy decides:
   heal  - the chain closes over the gap: Topology(step = k + 1, ids without the lost robot) goes to everyone,
           robot i - 1 and robot i + 1 become neighbours, an end robot's neighbour becomes a boundary robot;
   abort - the run stops with a message naming the robot, the step and the time.
-Losing the environment ends the run at once.
+Losing the environment or the recorder ends the run at once.
 """
 
 from __future__ import annotations
 
-import queue
 import time
 from dataclasses import dataclass
 
@@ -22,13 +28,14 @@ from schemas import messages as m
 from schemas.keys import Keys
 from schemas.scenario import Scenario
 from schemas.validate import decode
-from services.bus import PARENT_GONE, BusParams, Node
-from services.cli_common import scenario_to_json
-from services.runtime import Reporter
+from services.bus import BusParams, Node
+from services.errors import EXIT_FAILED
+from services.node import ENDINGS, Reporter, handle_signals
 
-EXIT_FAILED = 3
 ALIVE = "@alive"
 POLICIES = ("heal", "abort")
+FIRST_STEP_S_PER_ROBOT = 0.05  # the first step's deadline: clock.deadline plus this per robot
+PACE_REPORT_S = 1.0            # real time: at most one "cannot keep pace" diagnostic per this many seconds
 
 
 @dataclass(frozen=True)
@@ -43,86 +50,165 @@ class RunFailedError(Exception):
 
 
 def participants(keys: Keys, ids: list[int], recorder: bool = True) -> set[str]:
+    """The liveliness tokens the run waits for."""
     want = {keys.alive("env")} | {keys.alive("robot", i) for i in ids}
     return want | ({keys.alive("recorder")} if recorder else set())
+
+
+class Admission:
+    """The `join` queryable: checks each Hello's protocol, remembers what each participant runs."""
+
+    def __init__(self, sc: Scenario, rep: Reporter) -> None:
+        self.rep = rep
+        self.scenario = msgspec.to_builtins(sc)
+        self.members: dict[str, m.Member] = {}
+
+    def reply(self, data: bytes) -> bytes:
+        if not data:  # a ping (a participant flushing its last messages)
+            return m.encode(m.Welcome(protocol=m.PROTOCOL, accepted=True))
+        try:
+            hello = msgspec.json.decode(data, type=m.Hello)
+        except msgspec.MsgspecError:
+            proto = _protocol_of(data)
+            why = (f"it speaks protocol {proto}, this run speaks {m.PROTOCOL}" if proto not in (None, m.PROTOCOL)
+                   else "its Hello is not valid")
+            self.rep.log.warning("refused a participant: %s", why)
+            return m.encode(m.Welcome(protocol=m.PROTOCOL, accepted=False, reason=why))
+        if hello.protocol != m.PROTOCOL:
+            why = f"{hello.name} speaks protocol {hello.protocol}, this run speaks {m.PROTOCOL}"
+            self.rep.log.warning("refused %s", why)
+            return m.encode(m.Welcome(protocol=m.PROTOCOL, accepted=False, reason=why))
+        self.members[hello.name] = m.Member(name=hello.name, controller=hello.controller,
+                                            payload_kind=hello.payload_kind, payload_schema=hello.payload_schema,
+                                            telemetry_schema=hello.telemetry_schema)
+        return m.encode(m.Welcome(protocol=m.PROTOCOL, accepted=True, scenario=self.scenario))
+
+
+def _protocol_of(data: bytes) -> int | None:
+    try:
+        obj = msgspec.json.decode(data)
+    except msgspec.DecodeError:
+        return None
+    return obj.get("protocol") if isinstance(obj, dict) and isinstance(obj.get("protocol"), int) else None
 
 
 def run(sc: Scenario, params: BusParams, prefix: str = "plume", startup_timeout: float = 120.0,
         recorder: bool = True, on_robot_loss: str = "heal") -> int:
     keys = Keys(prefix)
     with Node(params) as node:
+        handle_signals(node)
         rep = Reporter(node, keys, "coordinator")
-        scenario_json = scenario_to_json(sc)
-        node.serve(keys.scenario, lambda: scenario_json)
-        node.subscribe(keys.env_done)
-        node.subscribe(keys.stop)
-        node.watch_liveliness(keys.alive_all, lambda k, alive: node.inbox.put((ALIVE, (k, alive))))
+        admission = Admission(sc, rep)
+        node.serve(keys("join"), admission.reply)
+        node.listen(keys.inbox("clock"), keys.wake("clock"))
+        node.subscribe(keys("stop"))
+        node.watch_liveliness(keys.alive_all,
+                              lambda k, alive: node.post(ALIVE, f"{int(alive)}{k}".encode()))
         node.token(keys.alive("coordinator"))
-        clock = Clock(node, keys, rep, sc, recorder, on_robot_loss)
+        clock = Clock(node, keys, rep, sc, admission, recorder, on_robot_loss)
         out = clock.run(startup_timeout)
-        node.put(keys.stop, m.encode(m.Stop(step=out.steps_done, t=clock.t(out.steps_done), reason=out.reason,
-                                            ok=out.ok)))
-        rep.log(("finished: " if out.ok else "run stopped: ") + out.reason)
+        node.put(keys("stop"), m.encode(m.Stop(step=out.steps_done, t=clock.t(out.steps_done), reason=out.reason,
+                                               ok=out.ok)), m.schema_name(m.Stop))
+        rep.log.info(("finished: " if out.ok else "run stopped: ") + out.reason)
         rep.publish_stats()
     return 0 if out.ok else EXIT_FAILED
 
 
 class Clock:
-    def __init__(self, node: Node, keys: Keys, rep: Reporter, sc: Scenario, recorder: bool,
-                 on_robot_loss: str = "heal") -> None:
+    def __init__(self, node: Node, keys: Keys, rep: Reporter, sc: Scenario, admission: Admission,
+                 recorder: bool, on_robot_loss: str = "heal") -> None:
         if on_robot_loss not in POLICIES:
             raise ValueError(f"on_robot_loss must be one of {POLICIES}")
-        self.node, self.keys, self.rep, self.sc = node, keys, rep, sc
+        self.node, self.keys, self.rep, self.sc, self.admission = node, keys, rep, sc, admission
         self.policy = on_robot_loss
         self.ids = list(range(1, sc.robots.count + 1))
         self.want = participants(keys, self.ids, recorder)
         self.alive: set[str] = set()
         self.epoch = 0
+        self.tick = node.publisher(keys("tick"), m.schema_name(m.Tick))
+        self._paced_at = -PACE_REPORT_S
+        self._late_steps = 0
 
     def t(self, k: int) -> float:
         return self.sc.clock.t_deploy + k * self.sc.clock.dt
 
+    def _name(self, key: str) -> str:
+        return key[len(self.keys.alive("")):].strip("/").replace("/", "-")
+
     def run(self, startup_timeout: float) -> Outcome:
-        missing = self.wait_for_all(startup_timeout)
-        if missing:
-            return Outcome(False, 0, f"participants did not join within {startup_timeout:.0f} s: {missing}")
-        self.rep.log(f"all {len(self.want)} participants joined; running {self.sc.clock.steps} steps")
+        try:
+            self.wait_for_all(startup_timeout)
+        except RunFailedError as e:
+            return Outcome(False, 0, str(e))
+        members = [self.admission.members[self._name(k)] for k in sorted(self.want) if self._name(k) in
+                   self.admission.members]
+        self.node.put(self.keys("start"), m.encode(m.Start(step=0, t=self.t(0), protocol=m.PROTOCOL,
+                                                           members=members)), m.schema_name(m.Start))
+        self.rep.log.info("all %d participants joined; running %d steps", len(self.want), self.sc.clock.steps)
         self.rep.ready()
-        k = 0
+        k, t0 = 0, time.monotonic()
         try:
             for k in range(self.sc.clock.steps + 1):
-                self.node.put(self.keys.tick, m.encode(m.Tick(step=k, t=self.t(k))))
+                self.pace(k, t0)
+                self.tick.put(m.encode(m.Tick(step=k, t=self.t(k))))
                 self.wait_step(k)
         except RunFailedError as e:
             self.rep.diag(k, self.t(k), "error", "run stopped", str(e))
             return Outcome(False, k, str(e))
+        if self._late_steps:
+            self.rep.diag(k, self.t(k), "warning", "real time not kept",
+                          f"{self._late_steps} of {self.sc.clock.steps} steps ended after their wall-clock slot")
         return Outcome(True, self.sc.clock.steps, "all steps done")
 
-    def _short(self, key: str) -> str:
-        return key[len(self.keys.alive("")):].strip("/").replace("/", "-")
+    def pace(self, k: int, t0: float) -> None:
+        """Real time: Tick(k) not before k dt / F seconds after Tick(0); a step already late is a diagnostic."""
+        factor = self.sc.clock.real_time
+        if factor <= 0.0:
+            return
+        slot = t0 + k * self.sc.clock.dt / factor
+        now = time.monotonic()
+        if now <= slot:
+            time.sleep(slot - now)
+            return
+        self._late_steps += 1
+        if now - self._paced_at >= PACE_REPORT_S:
+            self._paced_at = now
+            self.rep.diag(k, self.t(k), "warning", "cannot keep real time",
+                          f"step {k} starts {1e3 * (now - slot):.0f} ms after its slot at real-time factor "
+                          f"{factor:g} ({self._late_steps} late so far)")
 
-    def wait_for_all(self, timeout: float) -> str:
+    def _joined(self) -> set[str]:
+        return {k for k in self.want if k in self.alive and self._name(k) in self.admission.members}
+
+    def wait_for_all(self, timeout: float) -> None:
         end = time.monotonic() + timeout
-        while not self.want <= self.alive:
-            try:
-                key, data = self.node.inbox.get(timeout=max(0.0, end - time.monotonic()))
-            except queue.Empty:
-                return ", ".join(sorted(self._short(k) for k in self.want - self.alive))
-            if key == PARENT_GONE:
-                return "plume-up is gone"
+        while self._joined() != self.want:
+            ev = self.node.recv(max(0.0, min(1.0, end - time.monotonic())))
+            if ev is None:
+                if time.monotonic() >= end:
+                    missing = ", ".join(sorted(self._name(k) for k in self.want - self._joined()))
+                    raise RunFailedError(f"participants did not join within {timeout:.0f} s: {missing}")
+                continue
+            key, data = ev
+            if key in ENDINGS:
+                raise RunFailedError(ENDINGS[key])
             if key == ALIVE:
-                k, alive = data
-                (self.alive.add if alive else self.alive.discard)(k)
-        return ""
+                alive, name = data[:1] == b"1", data[1:].decode()
+                (self.alive.add if alive else self.alive.discard)(name)
+
+    def deadline_s(self, k: int) -> float:
+        c = self.sc.clock
+        return c.deadline + (FIRST_STEP_S_PER_ROBOT * len(self.ids) if k == 0 else 0.0)
 
     def wait_step(self, k: int) -> None:
         """Return when EnvDone(k) arrives, healing over lost robots on the way; RunFailedError if it cannot go on."""
-        deadline = time.monotonic() + self.sc.clock.deadline
+        deadline = time.monotonic() + self.deadline_s(k)
         named = False
         while True:
-            try:
-                key, data = self.node.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
-            except queue.Empty:
+            ev = self.node.recv(max(0.0, deadline - time.monotonic()))
+            if ev is None:
+                if time.monotonic() < deadline:
+                    continue
                 late = self.late(k)
                 if not named:  # first the deadline: name who is late; then, after the grace, they are lost
                     self.rep.diag(k, self.t(k), "warning", "step deadline passed", late.reason)
@@ -130,17 +216,18 @@ class Clock:
                     continue
                 if not late.robots:
                     raise RunFailedError(late.reason) from None
-                self.lose(k, late.robots, f"silent for {self.sc.clock.deadline + self.sc.clock.grace:g} s")
+                self.lose(k, late.robots, f"silent for {self.deadline_s(k) + self.sc.clock.grace:g} s")
                 named, deadline = False, time.monotonic() + self.sc.clock.deadline
                 continue
-            if key == PARENT_GONE:
-                raise RunFailedError("plume-up is gone")
+            key, data = ev
+            if key in ENDINGS:
+                raise RunFailedError(ENDINGS[key])
             if key == ALIVE:
-                self.on_liveliness(k, *data)
+                self.on_liveliness(k, data[1:].decode(), data[:1] == b"1")
                 continue
             msg, why = decode(self.keys, key, data)
             if msg is None:
-                self.rep.reject(k, self.t(k), key, why)
+                self.rep.reject(k, self.t(k), key, why or "")
             elif isinstance(msg, m.EnvDone) and msg.step == k:
                 return
             elif isinstance(msg, m.Stop):
@@ -157,7 +244,7 @@ class Clock:
             raise RunFailedError(f"the recorder was lost at step {k} (t = {self.t(k):.2f} s)")
         rid = self._robot_of(key)
         if rid is not None and rid in self.ids:
-            self.lose(k, [rid], "its process died (liveliness token gone)")
+            self.lose(k, [rid], "its process ended (liveliness token gone)")
 
     def _robot_of(self, key: str) -> int | None:
         prefix = self.keys.alive("robot") + "/"
@@ -175,8 +262,9 @@ class Clock:
             raise RunFailedError(what + "; no robot is left")
         self.epoch += 1
         self.rep.diag(k, self.t(k), "warning", "robot lost", f"{what}; the chain heals to {len(self.ids)} robots")
-        self.node.put(self.keys.topology, m.encode(m.Topology(step=k + 1, t=self.t(k + 1), ids=list(self.ids),
-                                                              epoch=self.epoch, lost=list(robots))))
+        self.node.put(self.keys("topology"), m.encode(m.Topology(step=k + 1, t=self.t(k + 1), ids=list(self.ids),
+                                                                 epoch=self.epoch, lost=list(robots))),
+                      m.schema_name(m.Topology))
 
     @dataclass(frozen=True)
     class Late:
@@ -185,9 +273,9 @@ class Clock:
 
     def late(self, k: int) -> Late:
         """Who is late: the environment says which robots' commands it still waits for."""
-        data = self.node.query(self.keys.env_status, timeout=1.0)
+        data = self.node.query(self.keys("status"), timeout=1.0)
         status = msgspec.json.decode(data) if data else None
-        head = f"step {k} (t = {self.t(k):.2f} s) missed its {self.sc.clock.deadline:g} s deadline: "
+        head = f"step {k} (t = {self.t(k):.2f} s) missed its {self.deadline_s(k):g} s deadline: "
         if status is None:
             return self.Late(head + "the environment does not answer", [])
         if status["step"] == k and status["missing"]:

@@ -1,101 +1,174 @@
-"""`plume-sim`: the whole scenario in one process, no bus: the reference the distributed run must equal.
+"""`plume-sim` and `simulate`: the whole scenario in one process, no bus: the reference the distributed run equals.
 
-It runs the same `World` and `AgentModel` step functions as `plume-env` and `plume-agent`, in the order the
-bus imposes (DESIGN.md, "Determinism"): at step k every robot computes from Sensors(k) and its neighbours'
-messages of step k - 1, then the world applies all commands in robot order and advances. Every message is
-encoded to the bytes that would cross the bus and decoded back before use, and written to the same MCAP
-channels as a distributed run.
+It runs the same `World` and `Robot` step functions as `plume-env` and `plume-agent`, in the order the bus
+imposes: at step k every robot computes from Sensors(k) and its neighbours' messages of step k - 1, then the
+world applies all commands in robot order and advances. Every message is encoded to the bytes that would cross
+the bus and decoded back before use, and handed to the run's observers (as py-pde's trackers): the MCAP writer
+(`recordings.observers.McapObserver`), a progress bar, an in-memory `Collector` that gives the paper's indices
+as numpy arrays without any file. From a notebook::
+
+    from schemas import scenario
+    from services.coordinator.sim import simulate
+    run = simulate(scenario.load("paper-multi"), controller="paper")
+    run.analysis.t, run.analysis.x, run.analysis.tracking, run.analysis.formation
 """
 
 from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
+from typing import Protocol
 
 import msgspec
 
-from recordings.mcap_io import RecordingWriter
-from recordings.meta import run_metadata
-from recordings.views import ViewBuilder
+from recordings.analyze import Analysis, analyze
+from recordings.observers import Collector
 from schemas import messages as m
 from schemas.keys import Keys
-from schemas.scenario import Scenario
-from services.agent.model import AgentModel
-from services.cli_common import Parser, add_scenario_args, guarded, scenario_from_args
+from schemas.scenario import Scenario, with_overrides
+from services.agent.controller import ControllerError, Spec
+from services.agent.robot import ControllerFault, make_robots
+from services.cli import Parser, add_scenario_args, guarded, scenario_from_args
+from services.errors import EXIT_FAILED, UsageError
 from services.environment.world import World
 
 
-@dataclass(frozen=True)
-class SimResult:
-    path: Path
+class Observer(Protocol):
+    """What the run loop tells an observer: the start, every message as it would cross the bus, the end."""
+
+    def start(self, sc: Scenario, members: Sequence[m.Member]) -> None: ...
+
+    def handle(self, key: str, kind: type, data: bytes, msg: msgspec.Struct) -> None: ...
+
+    def finish(self, reason: str, ok: bool) -> None: ...
+
+
+@dataclass
+class Run:
+    """What `simulate` returns: the steps run, whether it completed, and the in-memory collector's analysis."""
+
+    scenario: Scenario
     steps: int
-    messages: int
+    ok: bool
+    reason: str
     wall_s: float
+    collector: Collector | None = None
+    messages: int = 0
+    faults: list[str] = field(default_factory=list)
+
+    @property
+    def analysis(self) -> Analysis:
+        if self.collector is None:
+            raise ValueError("this run had no Collector (simulate(..., collect=True))")
+        return analyze(self.collector.recording())
 
 
-def default_out(sc: Scenario, producer: str) -> Path:
-    """recordings/<scenario>-<n>robots-<law>-<producer>-<UTC time>.mcap"""
-    stamp = datetime.now().astimezone().strftime("%Y%m%d-%H%M%S")
-    return Path("recordings") / f"{sc.name}-{sc.robots.count}robots-{sc.robots.control.law}-{producer}-{stamp}.mcap"
+class Progress:
+    """A tqdm bar over the steps (on stderr)."""
+
+    def __init__(self) -> None:
+        self._bar = None
+
+    def start(self, sc: Scenario, members: Sequence[m.Member]) -> None:
+        from tqdm import tqdm  # noqa: PLC0415
+
+        self._bar = tqdm(total=sc.clock.steps, unit="step", file=sys.stderr, dynamic_ncols=True, leave=False)
+
+    def handle(self, key: str, kind: type, data: bytes, msg: msgspec.Struct) -> None:
+        if kind is m.Truth and self._bar is not None and msg.step:
+            self._bar.update(msg.step - self._bar.n)
+
+    def finish(self, reason: str, ok: bool) -> None:
+        if self._bar is not None:
+            self._bar.close()
 
 
-def _through_bus(kind: type, msg: msgspec.Struct) -> tuple[bytes, msgspec.Struct]:
-    data = m.encode(msg)
-    return data, m.decoder(kind).decode(data)
+def members_of(sc: Scenario, specs: dict[str, Spec], ids: Iterable[int]) -> list[m.Member]:
+    """What each participant would say in its Hello (the in-process run has the same roster)."""
+    out = [m.Member(name="env"), m.Member(name="coordinator")]
+    for i in ids:
+        spec = specs[sc.robots.controller_of(i)]
+        pay, tel = spec.schemas()
+        out.append(m.Member(name=f"robot-{i}", controller=spec.name, payload_kind=spec.payload_kind,
+                            payload_schema=pay, telemetry_schema=tel))
+    return out
 
 
-def run(sc: Scenario, out: Path, command: list[str] | None = None, progress: bool = False) -> SimResult:
+def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence[Observer] = (),
+             collect: bool = True, prefix: str = "plume") -> Run:
+    """Run `sc` in this process; observers see every message. `controller` overrides the scenario's (all robots).
+
+    A controller that fails stops the run (ok = False, the reason names the robot, the step and the error);
+    the observers are finished either way. ControllerError for a controller that cannot be loaded.
+    """
+    if controller is not None:
+        sc = with_overrides(sc, controller=controller)
     t0 = time.perf_counter()
-    keys = Keys()
+    keys = Keys(prefix)
     world = World(sc)
-    agents = {i: AgentModel(i, sc.robots.control, sc.clock.dt, sc.plume.k) for i in world.ids}
-    for a in agents.values():
-        a.set_topology(world.ids, 0)
-    steps = sc.clock.steps
-    out.parent.mkdir(parents=True, exist_ok=True)
-    views = ViewBuilder.for_scenario(sc, keys)  # the Foxglove views, as the recorder writes them
-    with RecordingWriter(out) as w:
-        for name, rec in run_metadata(sc, "plume-sim", command).items():
-            w.add_metadata(name, rec)
+    specs: dict[str, Spec] = {}
+    robots = make_robots(sc, world.ids, specs)
+    for r in robots.values():
+        r.set_topology(world.ids, 0)
+    collector = Collector(keys) if collect else None
+    watchers = [*observers, *([collector] if collector else [])]
+    members = members_of(sc, specs, world.ids)
+    for o in watchers:
+        o.start(sc, members)
+    counted = [0]
 
-        def put(key: str, kind: type, msg: msgspec.Struct) -> msgspec.Struct:
-            data, back = _through_bus(kind, msg)
-            w.add(key, kind, data, round(msg.t * 1e9))
-            for v in views.feed(back):
-                w.add_raw(*v)
-            return back
+    def put(key: str, kind: type, msg: msgspec.Struct) -> msgspec.Struct:
+        data = m.encode(msg)
+        back = m.decoder(kind).decode(data)
+        counted[0] += 1
+        for o in watchers:
+            o.handle(key, kind, data, back)
+        return back
 
-        inbox: dict[int, dict[int, m.NeighbourMsg]] = {i: {} for i in world.ids}
+    put(keys("start"), m.Start, m.Start(step=0, t=world.step_time(0), protocol=m.PROTOCOL, members=members))
+    steps, k, ok, reason = sc.clock.steps, 0, True, "all steps done"
+    inbox: dict[int, dict[int, m.NeighbourMsg]] = {i: {} for i in world.ids}
+    try:
         for k in range(steps + 1):
             truth, sensors = world.observe(k)
-            put(keys.truth, m.Truth, truth)
+            put(keys("truth"), m.Truth, truth)
             if world.field_due(k) or k == steps:
-                put(keys.field, m.FieldSnapshot, world.snapshot(k))
+                put(keys("field"), m.FieldSnapshot, world.snapshot(k))
             if k == steps:
                 break
             nxt: dict[int, dict[int, m.NeighbourMsg]] = {i: {} for i in world.ids}
             cmds = []
             for reading in sensors:
-                s = put(keys.sensors(reading.id), m.Sensors, reading)
-                agent = agents[s.id]
-                cmd, outs = agent.step(s, {j: inbox[s.id][j] for j in agent.expects(k)})
-                cmds.append(put(keys.cmd(s.id), m.Command, cmd))
-                for o in outs:
-                    nxt[o.receiver][o.sender] = put(keys.to(o.sender, o.receiver), m.NeighbourMsg, o)
+                s = put(keys("sensors", i=reading.id), m.Sensors, reading)
+                robot = robots[s.id]
+                cmd, outs = robot.step(s, {j: inbox[s.id][j] for j in robot.expects(k)})
+                for o in outs:  # as the robot process does: its neighbours first, then its command
+                    nxt[o.receiver][o.sender] = put(keys("neighbour", i=o.receiver, j=o.sender), m.NeighbourMsg, o)
+                cmds.append(put(keys("cmd", i=s.id), m.Command, cmd))
             world.apply(cmds)
             world.advance()
             inbox = nxt
-            if progress and k % 100 == 0:
-                print(f"\rt = {world.step_time(k):6.2f} s  step {k}/{steps}", end="", file=sys.stderr, flush=True)
-        for v in views.finish():
-            w.add_raw(*v)
-        if progress:
-            print(file=sys.stderr)
-        n = sum(w.counts.values())
-    return SimResult(out, steps, n, time.perf_counter() - t0)
+    except ControllerFault as e:
+        ok, reason = False, str(e)
+        put(keys("diagnostics"), m.Diagnostic, m.Diagnostic(step=k, t=world.step_time(k), source="plume-sim",
+                                                             level="error", event="controller failed",
+                                                             detail=reason))
+    put(keys("stop"), m.Stop, m.Stop(step=k, t=world.step_time(k), reason=reason, ok=ok))
+    for o in watchers:
+        o.finish(reason, ok)
+    return Run(sc, k, ok, reason, time.perf_counter() - t0, collector, counted[0], [] if ok else [reason])
+
+
+def default_out(sc: Scenario, producer: str) -> Path:
+    """recordings/<scenario>-<n>robots-<controller>-<producer>-<local time>.mcap"""
+    stamp = datetime.now().astimezone().strftime("%Y%m%d-%H%M%S")
+    ctl = sc.robots.controller if not sc.robots.controllers else "mixed"
+    ctl = ctl.rsplit(":", 1)[-1].replace("/", "_")
+    return Path("recordings") / f"{sc.name}-{sc.robots.count}robots-{ctl}-{producer}-{stamp}.mcap"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -103,15 +176,28 @@ def main(argv: list[str] | None = None) -> int:
                                              "the reference that the distributed run must reproduce exactly.")
     add_scenario_args(p, required=True)
     p.add_argument("--out", "-o", type=Path, default=None, help="output .mcap (default under recordings/)")
-    p.add_argument("--quiet", "-q", action="store_true", help="no progress line")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
 
     def body() -> int:
+        from recordings.observers import McapObserver  # noqa: PLC0415
+
         sc = scenario_from_args(a)
         out = a.out or default_out(sc, "sim")
-        r = run(sc, out, command=["plume-sim", *(argv if argv is not None else sys.argv[1:])],
-                progress=not a.quiet)
-        print(f"wrote {r.path}: {r.steps} steps, {r.messages} messages, {r.wall_s:.1f} s")
+        command = ["plume-sim", *(argv if argv is not None else sys.argv[1:])]
+        try:
+            writer = McapObserver(out, producer="plume-sim", command=command)
+        except OSError as e:
+            raise UsageError(f"cannot write the recording {out}: {e.strerror or e}") from None
+        try:
+            r = simulate(sc, observers=[writer, *([] if a.quiet else [Progress()])], collect=False)
+        except ControllerError as e:
+            writer.abandon()
+            raise UsageError(str(e)) from None
+        if not r.ok:
+            print(f"plume-sim: {r.reason}; recording finished in {out}", file=sys.stderr)
+            return EXIT_FAILED
+        print(f"wrote {out}: {r.steps} steps, {r.messages} messages, {r.wall_s:.1f} s")
         return 0
 
     return guarded(body)

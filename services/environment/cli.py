@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.cli_common import Parser, UsageError, add_scenario_args, guarded, positive_float, scenario_from_args
+from services.cli import Parser, add_scenario_args, guarded, positive_float, scenario_from_args
+from services.errors import UsageError
 
 
 def field_main(argv: list[str] | None = None) -> int:
@@ -45,17 +46,19 @@ def field_main(argv: list[str] | None = None) -> int:
 
 
 def env_main(argv: list[str] | None = None) -> int:
-    from services.bus import BusParams  # noqa: PLC0415
-    from services.environment import node  # noqa: PLC0415
-    from services.nodes_cli import add_node_args, resolve_scenario  # noqa: PLC0415
+    from services.cli import add_node_args, bus_params, scenario_resolver  # noqa: PLC0415
+    from services.node import block_signals, setup_logging  # noqa: PLC0415
 
+    block_signals()
+    setup_logging()
     p = Parser(prog="plume-env", description="The field server: owns the flow, the plume and the robots' poses; "
                                              "answers each tick with ground truth and sensors, applies commands.")
     add_node_args(p)
     a = p.parse_args(argv)
 
     def body() -> int:
-        params = BusParams.from_args(a)
-        return node.run(resolve_scenario(a, params), params, a.prefix)
+        from services.environment import node  # noqa: PLC0415
+
+        return node.run(None, bus_params(a), a.prefix, a.wait, resolve=scenario_resolver(a))
 
     return guarded(body)

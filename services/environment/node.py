@@ -1,112 +1,121 @@
 """The field server on the bus: owns the World, answers each tick with truth and sensors, applies commands.
 
-Per tick k: publish Truth(k) (and a FieldSnapshot when due) and Sensors(k) to each robot, wait until every
-running robot's Command(k) is in, apply them together in robot order, advance the field, publish EnvDone(k).
+It reads its inbox `env/in/**` (the coordinator's Tick, every robot's Command) and the clock's topology and stop
+keys. Per tick k: publish Truth(k) (and a FieldSnapshot when due) and Sensors(k) to each robot, advance the field
+while the robots compute (the field does not depend on them), wait until every running robot's Command(k) is in,
+apply them together in robot order, publish EnvDone(k).
 """
 
 from __future__ import annotations
-
-import queue
 
 import msgspec
 
 from schemas import messages as m
 from schemas.keys import Keys
 from schemas.scenario import Scenario
-from schemas.validate import decode
-from services.bus import PARENT_GONE, BusParams, Node
+from services.bus import BusParams, Node
 from services.environment.world import World
-from services.runtime import Reporter
-
-WAIT_LOG_S = 2.0
-COORDINATOR_LOST = "@coordinator-lost"
+from services.node import WAIT_LOG_S, Reporter, handle_signals, join, serve_forever, watch_coordinator
 
 
-def run(sc: Scenario, params: BusParams, prefix: str = "plume", world: World | None = None) -> int:
+class EnvNode:
+    def __init__(self, world: World, node: Node, keys: Keys, rep: Reporter) -> None:
+        self.world, self.node, self.keys, self.rep = world, node, keys, rep
+        self.steps = world.sc.clock.steps
+        self.next_step, self.collecting, self.cmds = 0, None, {}
+        self.status = {"step": None, "missing": []}
+        schema = m.schema_name
+        self.truth = node.publisher(keys("truth"), schema(m.Truth))
+        self.field = node.publisher(keys("field"), schema(m.FieldSnapshot))
+        self.done = node.publisher(keys("done"), schema(m.EnvDone))
+        self.sensors = {i: node.publisher(keys("sensors", i=i), schema(m.Sensors)) for i in world.ids}
+
+    def step_time(self) -> tuple[int, float]:
+        return self.next_step, self.world.step_time(self.next_step)
+
+    def timeout(self) -> float:
+        return WAIT_LOG_S
+
+    def idle(self) -> None:
+        if self.collecting is not None:
+            self.rep.log.info("step %d: waiting for the commands of robots %s", self.collecting,
+                              sorted(set(self.world.ids) - set(self.cmds)))
+
+    def on(self, key: str, msg: msgspec.Struct) -> bool:
+        w = self.world
+        if isinstance(msg, m.Topology):
+            if msg.epoch <= w.epoch:
+                return True
+            w.epoch = msg.epoch
+            for rid in [i for i in w.ids if i not in msg.ids]:
+                w.remove(rid)
+                self.cmds.pop(rid, None)
+                self.rep.log.info("robot %d left the world (chain epoch %d)", rid, msg.epoch)
+        elif isinstance(msg, m.Tick):
+            if msg.step != self.next_step or self.collecting is not None:
+                self.rep.reject(*self.step_time(), key, f"tick {msg.step} while at step {self.next_step}")
+                return True
+            self.collecting, self.cmds = msg.step, {}
+            self._publish_step(msg.step)
+            if msg.step < self.steps:
+                w.advance()  # the field does not wait for the robots: advance it while they compute
+        elif isinstance(msg, m.Command):
+            if why := self._check_command(msg):
+                self.rep.reject(*self.step_time(), key, why)
+                return True
+            self.cmds[msg.id] = msg
+        else:
+            self.rep.reject(*self.step_time(), key, f"{type(msg).__name__} is not for the environment")
+            return True
+        self.status["step"], self.status["missing"] = self.collecting, sorted(set(w.ids) - set(self.cmds))
+        if self.collecting is not None and (self.collecting == self.steps or len(self.cmds) == len(w.ids)):
+            if self.collecting < self.steps:
+                w.apply([self.cmds[i] for i in w.ids])
+            self.done.put(m.encode(m.EnvDone(step=self.collecting, t=w.step_time(self.collecting),
+                                             commands=len(self.cmds))))
+            self.next_step, self.collecting = self.collecting + 1, None
+        return True
+
+    def _publish_step(self, k: int) -> None:
+        w = self.world
+        truth, sensors = w.observe(k)
+        self.truth.put(m.encode(truth))
+        if w.field_due(k) or k == self.steps:
+            self.field.put(m.encode(w.snapshot(k)))
+        if k < self.steps:
+            for s in sensors:
+                self.sensors[s.id].put(m.encode(s))
+
+    def _check_command(self, c: m.Command) -> str | None:
+        if self.collecting is None or c.step != self.collecting:
+            return f"command of step {c.step} while {'idle' if self.collecting is None else f'at {self.collecting}'}"
+        if c.id not in self.world.ids:
+            return f"command from robot {c.id}, which is not running"
+        if c.id in self.cmds:
+            return f"duplicate command of robot {c.id} for step {c.step}"
+        return None
+
+
+def run(sc: Scenario | None, params: BusParams, prefix: str = "plume", wait: float = 120.0, resolve=None) -> int:
     keys = Keys(prefix)
-    world = world or World(sc)  # the flow is solved (or loaded from the cache) before we join
-    steps = sc.clock.steps
     with Node(params) as node:
+        handle_signals(node)
+        welcome = join(node, keys, m.Hello(protocol=m.PROTOCOL, name="env"), wait)
+        sc = resolve(welcome) if resolve is not None else sc
+        world = World(sc)  # the flow is solved (or loaded from the cache) before we say we are ready
         rep = Reporter(node, keys, "env")
-        for k in (keys.tick, keys.stop, keys.topology, keys.all_cmds):
-            node.subscribe(k)
-        node.watch_liveliness(keys.alive("coordinator"),
-                              lambda _k, alive: None if alive else node.inbox.put((COORDINATOR_LOST, b"")))
-        status = {"step": None, "missing": []}
-        node.serve(keys.env_status, lambda: msgspec.json.encode(status))
+        part = EnvNode(world, node, keys, rep)
+        node.listen(keys.inbox("env"), keys.wake("env"))
+        for k in ("topology", "stop"):
+            node.subscribe(keys(k))
+        watch_coordinator(node, keys)
+        node.serve(keys("status"), lambda _q: msgspec.json.encode(part.status))
         node.token(keys.alive("env"))
         rep.ready()
-        rep.log(f"ready: {len(world.ids)} robots, {steps} steps, grid {world.grid.nx}x{world.grid.ny}")
-        next_step, collecting, cmds = 0, None, {}
-        while True:
-            try:
-                key, data = node.inbox.get(timeout=WAIT_LOG_S)
-            except queue.Empty:
-                if collecting is not None:
-                    missing = sorted(set(world.ids) - set(cmds))
-                    rep.log(f"step {collecting}: waiting for the commands of robots {missing}")
-                continue
-            if key in (PARENT_GONE, COORDINATOR_LOST):
-                rep.log(("plume-up" if key == PARENT_GONE else "the coordinator") + " is gone: stopping")
-                break
-            msg, why = decode(keys, key, data)
-            t_now = world.step_time(next_step)
-            if msg is None:
-                rep.reject(next_step, t_now, key, why)
-                continue
-            if isinstance(msg, m.Stop):
-                rep.log(f"stop at step {msg.step}: {msg.reason}")
-                break
-            if isinstance(msg, m.Topology):
-                if msg.epoch <= world.epoch:
-                    continue
-                world.epoch = msg.epoch
-                for rid in [i for i in world.ids if i not in msg.ids]:
-                    world.remove(rid)
-                    cmds.pop(rid, None)
-                    rep.log(f"robot {rid} left the world (chain epoch {msg.epoch})")
-            elif isinstance(msg, m.Tick):
-                if msg.step != next_step or collecting is not None:
-                    rep.reject(next_step, t_now, key, f"tick {msg.step} while at step {next_step}")
-                    continue
-                collecting, cmds = msg.step, {}
-                _publish_step(node, keys, world, msg.step)
-                if msg.step < steps:
-                    world.advance()  # the field does not wait for the robots: advance it while they compute
-            elif isinstance(msg, m.Command):
-                why = _check_command(msg, collecting, cmds, world)
-                if why:
-                    rep.reject(next_step, t_now, key, why)
-                    continue
-                cmds[msg.id] = msg
-            status["step"], status["missing"] = collecting, sorted(set(world.ids) - set(cmds))
-            if collecting is not None and (collecting == steps or len(cmds) == len(world.ids)):
-                if collecting < steps:
-                    world.apply([cmds[i] for i in world.ids])
-                node.put(keys.env_done, m.encode(m.EnvDone(step=collecting, t=world.step_time(collecting),
-                                                           commands=len(cmds))))
-                next_step, collecting = collecting + 1, None
+        rep.log.info("ready: %d robots, %d steps, grid %dx%d", len(world.ids), part.steps, world.grid.nx,
+                     world.grid.ny)
+        serve_forever(node, keys, rep, part)
         if world.clamped:
-            rep.diag(next_step, world.step_time(next_step), "info", "commands capped", f"{world.clamped} at v_max")
+            rep.diag(*part.step_time(), "info", "commands capped", f"{world.clamped} at v_max")
         rep.publish_stats()
     return 0
-
-
-def _publish_step(node: Node, keys: Keys, world: World, k: int) -> None:
-    truth, sensors = world.observe(k)
-    node.put(keys.truth, m.encode(truth))
-    if world.field_due(k) or k == world.sc.clock.steps:
-        node.put(keys.field, m.encode(world.snapshot(k)))
-    if k < world.sc.clock.steps:
-        for s in sensors:
-            node.put(keys.sensors(s.id), m.encode(s))
-
-
-def _check_command(c: m.Command, collecting: int | None, cmds: dict, world: World) -> str | None:
-    if collecting is None or c.step != collecting:
-        return f"command of step {c.step} while {'idle' if collecting is None else f'at step {collecting}'}"
-    if c.id not in world.ids:
-        return f"command from robot {c.id}, which is not running"
-    if c.id in cmds:
-        return f"duplicate command of robot {c.id} for step {c.step}"
-    return None

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from schemas.messages import Command, FieldSnapshot, Sensors, Truth
+from schemas.messages import Command, FieldSnapshot, Sensors, Truth, Vec2
 from schemas.scenario import Deploy, Scenario, ScenarioError
 from services.environment.flow import make_flow
 from services.environment.grid import Grid
@@ -91,7 +91,7 @@ class World:
                                f"{self.field_steps - self.deploy_steps}: cannot observe step {k}")
         t = self.step_time(k)
         sample = self.sampler().sample(self.x) if self.ids else None
-        truth = Truth(step=k, t=t, ids=list(self.ids), x=[(float(a), float(b)) for a, b in self.x],
+        truth = Truth(step=k, t=t, ids=list(self.ids), x=[Vec2(float(a), float(b)) for a, b in self.x],
                       theta=[float(a) for a in self.theta],
                       c=[] if sample is None else [float(a) for a in sample.c], c0=self.sc.robots.control.c0)
         return truth, self._sensors(k, t, sample)
@@ -104,11 +104,11 @@ class World:
                        v=sample.v[j:j + 1])
             if noise.c or noise.grad_c or noise.laplacian_c or noise.v:
                 s = add_noise(s, noise, np.random.default_rng([self.sc.seed, k, rid]))
-            out.append(Sensors(step=k, t=t, id=rid, x=(float(self.x[j, 0]), float(self.x[j, 1])),
+            out.append(Sensors(step=k, t=t, id=rid, x=Vec2(float(self.x[j, 0]), float(self.x[j, 1])),
                                theta=float(self.theta[j]), c=float(s.c[0]),
-                               grad_c=(float(s.grad_c[0, 0]), float(s.grad_c[0, 1])),
+                               grad_c=Vec2(float(s.grad_c[0, 0]), float(s.grad_c[0, 1])),
                                laplacian_c=float(s.laplacian_c[0]),
-                               v=(float(s.v[0, 0]), float(s.v[0, 1])), epoch=self.epoch))
+                               v=Vec2(float(s.v[0, 0]), float(s.v[0, 1])), epoch=self.epoch))
         return out
 
     def apply(self, cmds: Sequence[Command]) -> None:
@@ -116,7 +116,7 @@ class World:
         by_id = {c.id: c for c in cmds}
         if sorted(by_id) != self.ids:
             raise ValueError(f"commands for {sorted(by_id)} but robots are {self.ids}")
-        tau = np.array([by_id[i].tau for i in self.ids], dtype=float).reshape(-1, 2)
+        tau = np.array([(by_id[i].tau.x, by_id[i].tau.y) for i in self.ids], dtype=float).reshape(-1, 2)
         r = np.array([by_id[i].r for i in self.ids], dtype=float)
         if self.v_max is not None:
             speed = np.hypot(tau[:, 0], tau[:, 1])

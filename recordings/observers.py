@@ -1,0 +1,120 @@
+"""Observers of a run (as py-pde's trackers): each is told the start, every message, the end.
+
+- `McapObserver` writes the recording: every message's bytes on its channel with its exact schema, the
+  Foxglove views, the metadata, the scenario and the layout as attachments (and the layout beside the file);
+- `Collector` keeps in memory what the analysis needs, so a notebook, a test or a sweep gets the paper's
+  indices as numpy arrays without a file round trip (`Collector.recording()` feeds `recordings.analyze`).
+
+The in-process run (`services.coordinator.sim.simulate`) drives them directly; the recorder process drives the
+same writer with what it receives from the bus.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import msgspec
+
+from recordings.layout import layout_bytes, layout_path
+from recordings.mcap_io import BusSchemas, Recording, RecordingWriter, time_ns
+from recordings.meta import run_metadata, scenario_toml
+from recordings.views import ViewBuilder
+from schemas import messages as m
+from schemas.keys import Keys
+from schemas.scenario import Scenario
+
+
+class McapObserver:
+    """Writes a run to an MCAP file. `publish_time_ns` of `handle` (the recorder's wall-clock receive time)
+    defaults to the log time (simulation time)."""
+
+    def __init__(self, out: str | os.PathLike[str], *, producer: str, command: list[str] | None = None,
+                 prefix: str = "plume", views: bool = True, chunk_size: int | None = None) -> None:
+        self.path, self.producer, self.command, self.keys = Path(out), producer, command, Keys(prefix)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        kw = {} if chunk_size is None else {"chunk_size": chunk_size}
+        self.writer = RecordingWriter(self.path, **kw)
+        self.schemas = BusSchemas(self.keys)
+        self.with_views = views
+        self.views: ViewBuilder | None = None
+        self._t_ns = 0
+
+    def start(self, sc: Scenario, members: Sequence[m.Member] = ()) -> None:
+        w = self.writer.start()
+        for name, data in run_metadata(sc, self.producer, self.command, self.keys.prefix).items():
+            w.add_metadata(name, data)
+        w.add_attachment(f"{sc.name}.toml", "application/toml", scenario_toml(sc))
+        layout = layout_bytes(self.keys, sc)
+        w.add_attachment("layout.json", "application/json", layout)
+        layout_path(self.path).write_bytes(layout)
+        w.flush()
+        if self.with_views:
+            self.views = ViewBuilder.for_scenario(sc, self.keys)
+
+    def handle(self, key: str, kind: type, data: bytes, msg: msgspec.Struct,
+               publish_time_ns: int | None = None) -> None:
+        t = getattr(msg, "t", None)
+        if t is not None:
+            self._t_ns = max(self._t_ns, time_ns(t))  # the log time never runs backwards (Stats have no time)
+        if kind is m.Start:
+            self.schemas.start(msg)
+        self.writer.add(key, kind, data, self._t_ns, publish_time_ns, schema=self.schemas.of(key, kind))
+        if self.views is not None:
+            for v in self.views.feed(msg):
+                self.writer.add_view(v)
+
+    def handle_raw(self, topic: str, schema_name: str, schema: bytes, data: bytes,
+                   publish_time_ns: int | None = None) -> None:
+        """A message that is not a valid bus message (the recorder's `rejected` channel)."""
+        cid = self.writer.channel(topic, schema_name, schema)
+        self.writer.write(cid, topic, data, self._t_ns, publish_time_ns)
+
+    def finish(self, reason: str = "", ok: bool = True) -> None:
+        if self.views is not None:
+            for v in self.views.finish():
+                self.writer.add_view(v)
+        self.writer.finish()
+
+    def abandon(self) -> None:
+        """The run never started (a controller that cannot be loaded): no half-made file is left behind."""
+        with contextlib.suppress(OSError):
+            self.writer.finish()
+        for p in (self.path, layout_path(self.path)):
+            p.unlink(missing_ok=True)
+
+
+class Collector:
+    """Keeps, in memory, the messages the analysis reads (truth, field snapshots, diagnostics, start, stop)."""
+
+    KEEP = ("truth", "field", "diagnostics", "start", "stop", "cmd", "topology")
+
+    def __init__(self, keys: Keys | None = None, commands: bool = False) -> None:
+        self.keys = keys or Keys()
+        self.keep = set(self.KEEP) - (set() if commands else {"cmd"})
+        self.messages: list[tuple[str, str, int, bytes]] = []
+        self.meta: list[tuple[str, dict[str, str]]] = []
+        self._names: dict[str, str | None] = {}
+        self._t_ns = 0
+
+    def start(self, sc: Scenario, members: Sequence[m.Member] = ()) -> None:
+        self.meta = list(run_metadata(sc, "simulate", [], self.keys.prefix).items())
+
+    def handle(self, key: str, kind: type, data: bytes, msg: msgspec.Struct) -> None:
+        name = self._names.get(key, "")
+        if name == "":
+            hit = self.keys.match(key)
+            name = self._names[key] = hit[0] if hit else None
+        t = getattr(msg, "t", None)
+        if t is not None:
+            self._t_ns = max(self._t_ns, time_ns(t))
+        if name in self.keep:
+            self.messages.append((key, m.schema_name(kind), self._t_ns, data))
+
+    def finish(self, reason: str = "", ok: bool = True) -> None:
+        pass
+
+    def recording(self) -> Recording:
+        return Recording(None, list(self.messages), list(self.meta))

@@ -1,0 +1,229 @@
+"""The controller interface: what a user writes to run their own law on a robot, in-process or on the bus.
+
+A controller is a class (or any factory) called once per robot as ``Controller(robot_id, params, dt)`` and
+then ``step(sensors, inbox, place)`` at every step k:
+
+- `sensors`: the robot's own `schemas.messages.Sensors` of step k (Assumption 1);
+- `inbox`: exactly its neighbours' payloads of step k - 1, ``{sender id: payload}`` (the lock-step rule: a
+  one-step delay), each decoded into the controller's `Payload` type, or a `Foreign` when that neighbour runs
+  a controller with another payload kind;
+- `place`: its `Place` in the chain at step k (role, chain neighbours, the other boundary robot);
+
+and returns an `Output`: the body-frame `Move` (surge, sway, yaw rate: eq. (2)), the payload it sends each
+current neighbour (an instance of `Payload`: every step, since the neighbours' lock-step waits for it; a
+controller with nothing to say declares an empty Struct), and its telemetry (an instance of `Telemetry`,
+recorded with the command). `Payload` and `Telemetry` are msgspec Structs declared on the class;
+their JSON Schemas go into the recording, so every field can be plotted. A controller may also declare
+`Params`, a Struct decoded from the scenario's `[robots.params]` table.
+
+Names: `load("paper")` (built-ins: `BUILTIN`), an entry point of the group `plume_cosim.controllers`, or
+`path/to/file.py:Class` / `module:Class`. Errors are one line (`ControllerError`).
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import math
+import sys
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any, NamedTuple, Protocol
+
+import msgspec
+
+from schemas.messages import Sensors, Vec2
+from schemas.scenario import Control, Robots
+from schemas.wire import json_schema, subset_problems, title
+
+ENTRY_POINTS = "plume_cosim.controllers"
+BUILTIN = {
+    "paper": "services.agent.paper:Paper",
+    "paper-printed": "services.agent.paper:PaperPrinted",
+    "arc": "services.agent.arc:Arc",
+}
+ALIASES = {"default": "paper", "printed": "paper-printed"}  # --law NAME (the first plan's names)
+
+
+class ControllerError(ValueError):
+    """A controller that cannot be loaded or used; the message is one line."""
+
+
+class Move(msgspec.Struct, frozen=True):
+    """What the environment applies: surge and sway in the body frame, and the yaw rate (eq. 2)."""
+
+    tau: Vec2
+    r: float
+
+
+class Output(NamedTuple):
+    move: Move
+    payload: msgspec.Struct
+    telemetry: msgspec.Struct
+
+
+class Foreign(NamedTuple):
+    """A neighbour's payload of another kind than this controller's (a mixed team): its kind and raw fields."""
+
+    kind: str
+    data: dict[str, Any]
+
+
+class Place(NamedTuple):
+    """Where a robot is in the chain at a step (Assumption 2): its role, its chain neighbours, its partner.
+
+    role: "single" | "first" | "last" | "follower". `prev` is the neighbour toward the first robot and `next`
+    toward the last; the two boundary robots are also linked to each other (`partner`), which (18) needs.
+    """
+
+    role: str
+    prev: int | None
+    next: int | None
+    partner: int | None
+    size: int  # robots in the chain (the paper's n; a controller need not use it)
+
+
+@dataclass(frozen=True)
+class Params:
+    """What a controller is given besides its id and dt.
+
+    c0: the front c = c0 to track; k: the diffusion coefficient of (1) (model-based laws know it);
+    control: the scenario's `[robots.control]` table (the paper method's gains); own: `[robots.params]`
+    decoded into the controller's `Params` struct (a plain dict when it declares none).
+    """
+
+    c0: float
+    k: float
+    control: Control
+    own: Any = None
+
+
+class Controller(Protocol):
+    Payload: type[msgspec.Struct]
+    Telemetry: type[msgspec.Struct]
+
+    def step(self, sensors: Sensors, inbox: Mapping[int, Any], place: Place) -> Output: ...
+
+
+Factory = Callable[[int, Params, float], Controller]
+
+
+def steer(u: tuple[float, float], theta: float, k_theta: float) -> Move:
+    """A world-frame velocity u as a body-frame Move: ``tau = R(theta)^T u`` (3), so x_r' = u whatever the
+    heading (4), and the heading turned toward u, ``r = k_theta wrap(atan2(u_y, u_x) - theta)`` (r = 0 when
+    |u| is below 1e-9, where the direction means nothing)."""
+    c, s = math.cos(theta), math.sin(theta)
+    tau = Vec2(c * u[0] + s * u[1], -s * u[0] + c * u[1])
+    if math.hypot(u[0], u[1]) <= 1e-9:
+        return Move(tau, 0.0)
+    return Move(tau, k_theta * ((math.atan2(u[1], u[0]) - theta + math.pi) % (2.0 * math.pi) - math.pi))
+
+
+@dataclass(frozen=True)
+class Spec:
+    """A loaded controller: the factory, its name as given, and the kinds and schemas it speaks."""
+
+    name: str
+    factory: Factory
+    payload: type[msgspec.Struct]
+    telemetry: type[msgspec.Struct]
+    params: type[msgspec.Struct] | None
+
+    @property
+    def payload_kind(self) -> str:
+        return title(self.payload)
+
+    def schemas(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """(payload schema, telemetry schema), each inside the viewer's subset (ControllerError if not)."""
+        out = []
+        for what, kind in (("payload", self.payload), ("telemetry", self.telemetry)):
+            s = json_schema(kind)
+            if problems := subset_problems(s):
+                raise ControllerError(f"controller {self.name}: its {what} type {kind.__name__} cannot be shown in "
+                                      f"a viewer: {problems[0]} (use numbers, strings, booleans, nested structs, "
+                                      "lists of those; no tuples, unions or nested lists)")
+            out.append(s)
+        return out[0], out[1]
+
+    def make(self, robot_id: int, robots: Robots, k: float, dt: float) -> Controller:
+        """The controller of robot `robot_id`, with its parameters from the scenario."""
+        own: Any = dict(robots.params)
+        if self.params is not None:
+            try:
+                own = msgspec.convert(robots.params, self.params)
+            except msgspec.ValidationError as e:
+                raise ControllerError(f"controller {self.name}: robots.params: {e}") from None
+        try:
+            return self.factory(robot_id, Params(robots.control.c0, k, robots.control, own), dt)
+        except Exception as e:
+            raise ControllerError(f"controller {self.name} for robot {robot_id} could not start: "
+                                  f"{type(e).__name__}: {e}") from None
+
+
+def _from_file(path: str, attr: str) -> Any:
+    p = Path(path).expanduser()
+    if not p.is_file():
+        raise ControllerError(f"controller {path}:{attr}: no such file")
+    name = f"plume_user_controller_{abs(hash(str(p.resolve())))}"
+    spec = importlib.util.spec_from_file_location(name, p)
+    if spec is None or spec.loader is None:
+        raise ControllerError(f"controller {path}:{attr}: not a Python file")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # msgspec and dataclasses look classes up by module
+    try:
+        spec.loader.exec_module(module)
+    except Exception as e:
+        raise ControllerError(f"controller {path}: importing it failed: {type(e).__name__}: {e}") from None
+    return module
+
+
+def _target(name: str) -> Any:
+    """The object a controller name points to."""
+    name = ALIASES.get(name, name)
+    ref = BUILTIN.get(name)
+    if ref is None:
+        eps = metadata.entry_points(group=ENTRY_POINTS)
+        hit = [ep for ep in eps if ep.name == name]
+        if hit:
+            try:
+                return hit[0].load()
+            except Exception as e:
+                raise ControllerError(f"controller {name}: its entry point failed to load: {e}") from None
+        ref = name
+    mod, colon, attr = ref.rpartition(":")
+    if not colon or not mod or not attr:
+        known = ", ".join([*BUILTIN, *sorted(ep.name for ep in metadata.entry_points(group=ENTRY_POINTS))])
+        raise ControllerError(f"controller {name!r}: not a built-in or installed one ({known}), nor "
+                              "path/to/file.py:Class or module:Class")
+    if mod.endswith(".py") or "/" in mod:
+        module = _from_file(mod, attr)
+    else:
+        try:
+            module = importlib.import_module(mod)
+        except Exception as e:
+            raise ControllerError(f"controller {name}: cannot import {mod} ({type(e).__name__}: {e})") from None
+    try:
+        return getattr(module, attr)
+    except AttributeError:
+        raise ControllerError(f"controller {name}: {mod} has no {attr}") from None
+
+
+def load(name: str) -> Spec:
+    """Resolve a controller name to its `Spec`; ControllerError (one line) when it cannot be used."""
+    target = _target(name)
+    kinds = []
+    for what in ("Payload", "Telemetry"):
+        kind = getattr(target, what, None)
+        if not (isinstance(kind, type) and issubclass(kind, msgspec.Struct)):
+            raise ControllerError(f"controller {name}: it must declare {what} = <a msgspec.Struct class>")
+        kinds.append(kind)
+    params = getattr(target, "Params", None)
+    if params is not None and not (isinstance(params, type) and issubclass(params, msgspec.Struct)):
+        raise ControllerError(f"controller {name}: Params must be a msgspec.Struct class")
+    if not callable(target):
+        raise ControllerError(f"controller {name}: {target!r} is not a class or factory")
+    spec = Spec(name, target, kinds[0], kinds[1], params)
+    spec.schemas()
+    return spec

@@ -1,0 +1,158 @@
+"""The paper's method as controllers: `paper` (the working method, the default) and `paper-printed`.
+
+Roles (Assumption 2, from the robot's `Place` in the chain):
+- single: Problem 1, observer (15) and control (16), patrolling at v_d = control.k4;
+- first (k4 = +control.k4) and last (k4 = -control.k4): boundary robots, (17), switching to (18) once
+  t >= t_switch and |x_hat_1 - x_hat_n| <= l_dis (latched). (18) needs the partner's estimate, which
+  Assumption 2 gives no channel for: the two boundary robots are linked to each other, carrying only that;
+  they use nothing from the followers;
+- follower: (19) with k4 from its chain neighbours only; k4 = 0 while their payloads are missing.
+
+`paper` runs the method with our departures, each a switch of `schemas.scenario.Control`: the derived advection
+sign (`advection`), the attracting sign of (18) (`boundary`), the distance-balancing form of (19c) (`follower`),
+Remark 3's adaptive k3 with k2 (`adaptive_k3`) and its deadbeat cap (`k3_cap`). `paper-printed` forces every
+switch to the printed form and k3 to its fixed value (Section V: k3 = 5), whatever the scenario says.
+
+Off the plume (|grad_c| < grad_min) a robot climbs the gradient; with a non-finite reading or a zero gradient
+it holds; in both x_hat follows the robot (`services.agent.laws.mode`). The estimate starts at x_hat = x_r.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import msgspec
+import numpy as np
+
+from schemas.messages import Sensors, Vec2
+from schemas.scenario import Control
+from services.agent import laws
+from services.agent.controller import Move, Output, Params, Place
+
+
+class PaperPayload(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """What a robot of the paper's method sends its neighbours: its estimate, and A grad c for (19c) as printed."""
+
+    x_hat: Vec2
+    a_grad_c: Vec2
+
+
+class PaperTelemetry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """What the paper's method reports with each command."""
+
+    mode: str              # "track" | "climb" | "hold"
+    x_hat: Vec2            # observer estimate after this step
+    k4: float              # tangential speed used this step ((17), (18) or (19c))
+    switched: bool         # a boundary robot running (18)
+    saturated: bool        # |u| exceeded v_max and was scaled down
+    u: Vec2                # world-frame velocity the law asked for, before saturation
+
+
+def _vec(a: np.ndarray) -> Vec2:
+    return Vec2(float(a[0]), float(a[1]))
+
+
+def _finite(a: np.ndarray) -> bool:
+    return math.isfinite(a[0]) and math.isfinite(a[1])
+
+
+class Paper:
+    """Observer (15)/(17b)/(19b) and control (16)/(17a)/(19a) of one robot, with our departures as switches."""
+
+    Payload = PaperPayload
+    Telemetry = PaperTelemetry
+
+    def __init__(self, robot_id: int, params: Params, dt: float) -> None:
+        if not dt > 0.0:
+            raise ValueError(f"dt must be positive, got {dt}")
+        self.robot_id, self.dt, self.k = robot_id, float(dt), float(params.k)
+        self.control = self._control(params.control)
+        self._x_hat: np.ndarray | None = None
+        self._switched = False
+        self._switch_role = ""  # the role the latch belongs to
+
+    @staticmethod
+    def _control(c: Control) -> Control:
+        return c
+
+    def step(self, s: Sensors, inbox: Mapping[int, object], place: Place) -> Output:
+        c = self.control
+        role = place.role
+        if role != self._switch_role:  # a new boundary robot starts its switch over
+            self._switched, self._switch_role = False, role
+        x_r, g = np.array((s.x.x, s.x.y), dtype=float), np.array((s.grad_c.x, s.grad_c.y), dtype=float)
+        x_hat = x_r.copy() if self._x_hat is None else self._x_hat
+        v = np.array((s.v.x, s.v.y), dtype=float)
+        mode = laws.mode(x_r, s.theta, s.c, g, s.laplacian_c, v, c.grad_min)
+        k4, switched = 0.0, self._switched
+        if mode == "track":
+            k4, switched = self._k4(place, s.t, x_hat, g, inbox)
+            innov = laws.innovation(x_r, s.c, g, x_hat, c.c0)
+            if c.adaptive_k3:
+                k3 = laws.k3_adaptive(innov, g, c.k2, self.dt, cap=c.k3_cap)
+            else:
+                k3 = min(c.k3, laws.k3_limit(g, self.dt)) if c.k3_cap else c.k3
+            x_hat_dot, u = laws.track(x_r, s.c, g, s.laplacian_c, v, x_hat, k4, self.k, c.c0, k3, c.k6,
+                                      c.advection)
+            x_hat_next = x_hat + self.dt * x_hat_dot
+            if not (_finite(u) and _finite(x_hat_next)):  # overflow on absurd readings: never emit NaN
+                mode, k4, switched = "hold", 0.0, self._switched
+        if mode == "climb":
+            u = laws.climb(g, c.climb_speed, c.v_max)
+            x_hat_next = x_r + self.dt * u  # where the robot will be: tracking restarts from there
+        elif mode == "hold":
+            u = np.zeros(2)
+            x_hat_next = x_r if _finite(x_r) else x_hat if _finite(x_hat) else np.zeros(2)
+        u_sat, saturated = laws.saturate(u, c.v_max)
+        if mode == "hold":
+            tau, r = np.zeros(2), 0.0
+        else:
+            tau, r = laws.body_velocity(u_sat, s.theta), laws.heading_rate(u_sat, s.theta, c.k_theta)
+        self._x_hat, self._switched = x_hat_next, switched
+        a_grad_c = laws.A @ g if _finite(g) else np.zeros(2)
+        est = _vec(x_hat_next)
+        return Output(Move(_vec(tau), float(r)), PaperPayload(est, _vec(a_grad_c)),
+                      PaperTelemetry(mode, est, float(k4), switched, saturated, _vec(u)))
+
+    def _k4(self, place: Place, t: float, x_hat: np.ndarray, g: np.ndarray,
+            inbox: Mapping[int, object]) -> tuple[float, bool]:
+        """Tangential speed of this step and the boundary switch: v_d (16), k4_i of (17)/(18) or (19c)."""
+        c = self.control
+        if place.role == "single":
+            return c.k4, False
+        if place.role in ("first", "last"):
+            first = place.role == "first"
+            partner = _payload(inbox, place.partner)
+            switched = self._switched
+            if not switched and partner is not None and t >= c.t_switch:
+                d = x_hat - np.array((partner.x_hat.x, partner.x_hat.y))
+                switched = math.hypot(d[0], d[1]) <= c.l_dis
+            if not switched:
+                return (c.k4 if first else -c.k4), False
+            if partner is None:  # chain just healed, partner not heard yet: stay
+                return 0.0, True
+            return laws.k4_boundary(x_hat, np.array((partner.x_hat.x, partner.x_hat.y)), g, c.k7, c.boundary), True
+        prev, nxt = _payload(inbox, place.prev), _payload(inbox, place.next)
+        if prev is None or nxt is None:
+            return 0.0, False
+        return laws.k4_follower(np.array((prev.x_hat.x, prev.x_hat.y)), np.array((prev.a_grad_c.x, prev.a_grad_c.y)),
+                                x_hat, g, np.array((nxt.x_hat.x, nxt.x_hat.y)),
+                                np.array((nxt.a_grad_c.x, nxt.a_grad_c.y)), c.k5, c.follower), False
+
+
+def _payload(inbox: Mapping[int, object], sender: int | None) -> PaperPayload | None:
+    """The sender's payload if it is one of ours (a neighbour running another controller counts as silent)."""
+    p = inbox.get(sender) if sender is not None else None
+    return p if isinstance(p, PaperPayload) else None
+
+
+class PaperPrinted(Paper):
+    """The method exactly as printed: (7)-(19) with the printed advection sign, (18)'s printed sign, (19c) on
+    absolute positions, and the fixed k3 of Section V (no Remark 3, no cap). The off-plume climb and hold stay
+    (the printed laws divide by |grad c|)."""
+
+    @staticmethod
+    def _control(c: Control) -> Control:
+        return msgspec.structs.replace(c, advection="printed", boundary="printed", follower="printed",
+                                       adaptive_k3=False, k3_cap=False)

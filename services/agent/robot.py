@@ -1,0 +1,209 @@
+"""One robot's step around its controller: the chain it is in, the lock-step rule, and what goes on the wire.
+
+The same `Robot` runs in the in-process reference (`plume-sim`) and inside each robot process; it holds no bus
+code. Step k is a pure function of the controller's state after step k-1, `Sensors` of step k and the
+neighbours' `NeighbourMsg` of step k-1 (a one-step delay, like a Jacobi co-simulation master).
+
+The chain (`set_topology`) decides who a robot exchanges messages with (`chain_neighbours`): a follower its
+two chain neighbours, a boundary robot its chain neighbour and the other boundary robot (which (18) needs).
+A neighbour message carries its controller's payload with the payload's kind; a controller gets payloads of
+its own kind decoded into its `Payload` struct and others as `Foreign` (a mixed team).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import msgspec
+
+from schemas import messages as m
+from services.agent.controller import Controller, Foreign, Move, Output, Place, Spec
+
+
+class ControllerFault(RuntimeError):
+    """The controller failed at a step (raised, returned NaN or the wrong type); one line naming robot and step."""
+
+
+def chain_neighbours(ids: Sequence[int], robot_id: int) -> tuple[int, ...]:
+    """Who `robot_id` exchanges NeighbourMsg with in the chain `ids` (a symmetric relation).
+
+    Follower ids[j]: (ids[j-1], ids[j+1]); ids[0]: (ids[1], ids[-1]); ids[-1]: (ids[-2], ids[0]);
+    two robots: each other; one robot: nobody.
+    """
+    j = list(ids).index(robot_id)
+    n = len(ids)
+    if n == 1:
+        return ()
+    if n == 2:
+        return (ids[1 - j],)
+    if j == 0:
+        return (ids[1], ids[-1])
+    if j == n - 1:
+        return (ids[-2], ids[0])
+    return (ids[j - 1], ids[j + 1])
+
+
+def place_in(ids: Sequence[int], robot_id: int) -> Place:
+    """The robot's `Place` in the chain `ids`."""
+    j, n = list(ids).index(robot_id), len(ids)
+    prev = ids[j - 1] if j > 0 else None
+    nxt = ids[j + 1] if j < n - 1 else None
+    if n == 1:
+        return Place("single", None, None, None, 1)
+    if j == 0:
+        return Place("first", None, nxt, ids[-1], n)
+    if j == n - 1:
+        return Place("last", prev, None, ids[0], n)
+    return Place("follower", prev, nxt, None, n)
+
+
+class Robot:
+    """A controller stepped by messages, with its chain (`set_topology`) and the lock-step checks."""
+
+    def __init__(self, robot_id: int, spec: Spec, controller: Controller) -> None:
+        self.robot_id = int(robot_id)
+        self.spec, self.controller = spec, controller
+        self.kind = spec.payload_kind
+        self._payload_dec = msgspec.json.Decoder(spec.payload)
+        self._telemetry_dec = msgspec.json.Decoder(spec.telemetry)
+        self._chains: list[tuple[int, tuple[int, ...]]] = []  # (from step, ids), steps increasing
+        self._last_step: int | None = None
+
+    # -- topology ------------------------------------------------------------------------------------
+    def set_topology(self, ids: Sequence[int], step: int) -> None:
+        """Use the chain `ids` from `step` on (at start, and when the chain heals after a loss).
+
+        It may be set ahead of time: steps before `step` keep the chain in force then. The messages of step
+        k go to the neighbours of the chain in force at k, so at the first step of a new chain a robot
+        expects only the neighbours it had at step - 1 as well (`expects`). Setting the chain that is
+        already the latest is a no-op at any step (a repeated or late initial topology); another chain for
+        a step already computed raises ValueError.
+        """
+        ids = tuple(int(i) for i in ids)
+        if self._chains and ids == self._chains[-1][1]:
+            return
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"topology {list(ids)} repeats a robot")
+        if self.robot_id not in ids:
+            raise ValueError(f"robot {self.robot_id} is not in the topology {list(ids)}")
+        if step < 0 or (self._last_step is not None and step <= self._last_step):
+            raise ValueError(f"topology for step {step}: robot {self.robot_id} has computed {self._last_step}")
+        self._chains = [(s0, c) for s0, c in self._chains if s0 < step] + [(int(step), ids)]
+
+    def chain_at(self, step: int) -> tuple[int, ...]:
+        """The chain in force at `step` (empty before the first one)."""
+        ids: tuple[int, ...] = ()
+        for s0, c in self._chains:
+            if s0 <= step:
+                ids = c
+        return ids
+
+    def neighbours_at(self, step: int) -> tuple[int, ...]:
+        """Who this robot sends its NeighbourMsg of `step` to."""
+        ids = self.chain_at(step)
+        return chain_neighbours(ids, self.robot_id) if ids else ()
+
+    @property
+    def neighbours(self) -> tuple[int, ...]:
+        """Ids this robot sends NeighbourMsg to, and expects them from, in the latest chain set."""
+        return chain_neighbours(self._chains[-1][1], self.robot_id) if self._chains else ()
+
+    def role_at(self, step: int) -> str:
+        """"single" | "first" | "last" | "follower" ("" before the first chain)."""
+        ids = self.chain_at(step)
+        return place_in(ids, self.robot_id).role if ids else ""
+
+    def expects(self, step: int) -> frozenset[int]:
+        """Senders whose NeighbourMsg of step - 1 this robot needs before computing `step`.
+
+        ``neighbours_at(step) & neighbours_at(step - 1)``: all its neighbours while the chain holds, none at
+        step 0, and at the first step of a new chain only those that were neighbours already (the relation
+        is symmetric, so they are exactly those who sent to it at step - 1).
+        """
+        if not self.chain_at(step):
+            raise ValueError(f"robot {self.robot_id}: no topology for step {step}")
+        return frozenset(self.neighbours_at(step)) & frozenset(self.neighbours_at(step - 1))
+
+    # -- step ------------------------------------------------------------------------------------------
+    def step(self, s: m.Sensors, inbox: Mapping[int, m.NeighbourMsg]) -> tuple[m.Command, list[m.NeighbourMsg]]:
+        """Compute step `s.step` from `s` and the neighbours' messages of step `s.step - 1`.
+
+        Messages from senders not in `expects(s.step)` are ignored. Raises ValueError when an expected
+        sender is missing, a message is of another step or not addressed to this robot, or steps are
+        skipped or repeated; ControllerFault when the controller fails.
+        """
+        got = self._check(s, inbox)
+        ids = self.chain_at(s.step)
+        payloads = {j: self._payload_of(msg) for j, msg in got.items()}
+        try:
+            out = self.controller.step(s, payloads, place_in(ids, self.robot_id))
+        except Exception as e:
+            raise self._fault(s, f"{type(e).__name__}: {e}") from None
+        move, payload, telemetry = self._outputs(s, out)
+        self._last_step = s.step
+        cmd = m.Command(step=s.step, t=s.t, id=self.robot_id, tau=move.tau, r=move.r, telemetry=telemetry)
+        msgs = [m.NeighbourMsg(step=s.step, t=s.t, sender=self.robot_id, receiver=j, kind=self.kind,
+                               payload=payload) for j in self.neighbours_at(s.step)]
+        return cmd, msgs
+
+    def _payload_of(self, msg: m.NeighbourMsg) -> object:
+        if msg.kind != self.kind:
+            return Foreign(msg.kind, msg.payload)
+        try:
+            return msgspec.convert(msg.payload, self.spec.payload)
+        except msgspec.ValidationError:
+            return Foreign(msg.kind, msg.payload)
+
+    def _fault(self, s: m.Sensors, what: str) -> ControllerFault:
+        return ControllerFault(f"robot {self.robot_id}, step {s.step} (t = {s.t:.2f} s): controller "
+                               f"{self.spec.name} failed: {what}")
+
+    def _outputs(self, s: m.Sensors, out: object) -> tuple[Move, dict, dict]:
+        """The controller's Output as wire objects; ControllerFault for a wrong type or a non-finite number."""
+        if not (isinstance(out, tuple) and len(out) == 3):
+            raise self._fault(s, f"step returned {type(out).__name__}, not Output(move, payload, telemetry)")
+        move, payload, telemetry = out if isinstance(out, Output) else Output(*out)
+        if not isinstance(move, Move):
+            raise self._fault(s, f"the move is a {type(move).__name__}, not a Move")
+        if not all(math.isfinite(v) for v in (move.tau.x, move.tau.y, move.r)):
+            raise self._fault(s, f"the move is not finite (tau = ({move.tau.x}, {move.tau.y}), r = {move.r})")
+        checked = []
+        for what, value, kind, dec in (("payload", payload, self.spec.payload, self._payload_dec),
+                                       ("telemetry", telemetry, self.spec.telemetry, self._telemetry_dec)):
+            if not isinstance(value, kind):
+                raise self._fault(s, f"the {what} is a {type(value).__name__}, not a {kind.__name__}")
+            try:  # the strict round trip the receiver will do: NaN and infinities (null, 1e999) do not pass
+                dec.decode(msgspec.json.encode(value))
+            except msgspec.DecodeError as e:
+                raise self._fault(s, f"the {what} does not survive the wire ({e}): a NaN or an infinity?") from None
+            checked.append(msgspec.to_builtins(value))
+        return move, checked[0], checked[1]
+
+    def _check(self, s: m.Sensors, inbox: Mapping[int, m.NeighbourMsg]) -> dict[int, m.NeighbourMsg]:
+        if s.id != self.robot_id:
+            raise ValueError(f"robot {self.robot_id} got the sensors of robot {s.id}")
+        if self._last_step is not None and s.step != self._last_step + 1:
+            raise ValueError(f"robot {self.robot_id}: step {s.step} after step {self._last_step}")
+        need = self.expects(s.step)
+        missing = sorted(need - inbox.keys())
+        if missing:
+            raise ValueError(f"robot {self.robot_id}, step {s.step}: no message from {missing}")
+        for sender, msg in inbox.items():
+            if msg.step != s.step - 1 or msg.sender != sender or msg.receiver != self.robot_id:
+                raise ValueError(f"robot {self.robot_id}, step {s.step}: inbox[{sender}] is step {msg.step} "
+                                 f"from {msg.sender} to {msg.receiver}, expected step {s.step - 1}")
+        return {j: inbox[j] for j in need}
+
+
+def make_robots(sc, ids: Sequence[int], specs: dict[str, Spec] | None = None) -> dict[int, Robot]:
+    """The robots `ids` of scenario `sc` with their controllers (specs loaded once per name)."""
+    from services.agent.controller import load  # noqa: PLC0415
+
+    specs = {} if specs is None else specs
+    out = {}
+    for i in ids:
+        name = sc.robots.controller_of(i)
+        spec = specs.get(name) or specs.setdefault(name, load(name))
+        out[i] = Robot(i, spec, spec.make(i, sc.robots, sc.plume.k, sc.clock.dt))
+    return out
