@@ -21,6 +21,7 @@ import numpy as np
 from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
+from mcap import writer as mcap_writer
 from mcap.writer import CompressionType, Writer
 
 from schemas import messages as m
@@ -30,6 +31,20 @@ from schemas.wire import schema_bytes, title
 MAGIC = b"\x89MCAP0\r\n"
 JSON, JSONSCHEMA = "json", "jsonschema"
 DEFAULT_CHUNK_SIZE = 256 * 1024
+ZSTD_LEVEL = 6  # a tenth smaller than zstandard's default 3 on this traffic, at about 2 us more per message
+
+
+class _Zstd:
+    """What `mcap.writer` calls to compress a chunk (`zstandard.compress(data)`, fixed at level 3), at our level:
+    the mcap writer has no level option, so `RecordingWriter` lends it this in place of the module."""
+
+    def __init__(self, level: int) -> None:
+        import zstandard  # noqa: PLC0415
+
+        self._c = zstandard.ZstdCompressor(level=level)
+
+    def compress(self, data: bytes) -> bytes:
+        return self._c.compress(data)
 
 
 def time_ns(t: float) -> int:
@@ -99,8 +114,10 @@ class RecordingWriter:
                  compression: CompressionType | None = None) -> None:
         self._own = not hasattr(output, "write")
         self._stream: IO[bytes] = open(output, "wb") if self._own else output  # type: ignore[arg-type]  # noqa: SIM115
-        self._writer = Writer(self._stream, chunk_size=chunk_size,
-                              compression=_best_compression() if compression is None else compression)
+        comp = _best_compression() if compression is None else compression
+        if comp == CompressionType.ZSTD and not isinstance(mcap_writer.zstandard, _Zstd):
+            mcap_writer.zstandard = _Zstd(ZSTD_LEVEL)
+        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=comp)
         self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[str, tuple[int, str]] = {}  # topic -> (channel id, schema name)
         self._counts: dict[str, int] = {}
@@ -307,7 +324,10 @@ class Recording:
         """(t, c with shape (ny, nx), (x0, y0, hx, hy)) per snapshot, in time order."""
         out = []
         for f in self.decoded("field", m.FieldSnapshot):
-            c = np.frombuffer(f.c, dtype="<f4").reshape(f.ny, f.nx)
+            if self.protocol == 1:  # protocol 1: raw float32
+                c = np.frombuffer(f.c, dtype="<f4").reshape(f.ny, f.nx)
+            else:
+                c = m.unpack_grid(f.c, f.ny, f.nx)
             out.append((f.t, c, (f.x0, f.y0, f.hx, f.hy)))
         out.sort(key=lambda p: p[0])
         return out

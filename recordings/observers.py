@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import msgspec
 
 from recordings.layout import layout_bytes, layout_path
-from recordings.mcap_io import BusSchemas, Recording, RecordingWriter, time_ns
+from recordings.mcap_io import BusSchemas, Recording, RecordingWriter, View, time_ns
 from recordings.meta import run_metadata, scenario_toml
 from recordings.views import ViewBuilder
 from schemas import messages as m
@@ -40,6 +40,7 @@ class McapObserver:
         self.schemas = BusSchemas(self.keys)
         self.with_views = views
         self.views: ViewBuilder | None = None
+        self.on_view: Callable[[View], None] | None = None  # the live server: it gets the file's views
         self._t_ns = 0
 
     def start(self, sc: Scenario, members: Sequence[m.Member] = ()) -> None:
@@ -63,8 +64,7 @@ class McapObserver:
             self.schemas.start(msg)
         self.writer.add(key, kind, data, self._t_ns, publish_time_ns, schema=self.schemas.of(key, kind))
         if self.views is not None:
-            for v in self.views.feed(msg):
-                self.writer.add_view(v)
+            self._views(self.views.feed(msg))
 
     def handle_raw(self, topic: str, schema_name: str, schema: bytes, data: bytes,
                    publish_time_ns: int | None = None) -> None:
@@ -72,10 +72,15 @@ class McapObserver:
         cid = self.writer.channel(topic, schema_name, schema)
         self.writer.write(cid, topic, data, self._t_ns, publish_time_ns)
 
+    def _views(self, views: list[View]) -> None:
+        for v in views:
+            self.writer.add_view(v)
+            if self.on_view is not None:
+                self.on_view(v)
+
     def finish(self, reason: str = "", ok: bool = True) -> None:
         if self.views is not None:
-            for v in self.views.finish():
-                self.writer.add_view(v)
+            self._views(self.views.finish())
         self.writer.finish()
 
     def abandon(self) -> None:

@@ -179,17 +179,19 @@ class ViewBuilder:
                    robots_every=max(1, round(ROBOTS_PERIOD_S / sc.clock.dt)), robot_size=round(extent / 80, 3),
                    source_radius=sc.plume.source_radius)
 
-    def channels(self) -> list[tuple[str, str, bytes]]:
-        """(topic, schema name, schema) of every channel this builder writes (the live server advertises them)."""
-        return [(FIELD_TOPIC, "foxglove.Grid", SCHEMA_BYTES["foxglove.Grid"]),
-                (FRONT_TOPIC, "foxglove.SceneUpdate", SCHEMA_BYTES["foxglove.SceneUpdate"]),
-                (ROBOTS_TOPIC, "foxglove.SceneUpdate", SCHEMA_BYTES["foxglove.SceneUpdate"]),
-                (TF_TOPIC, "foxglove.FrameTransform", SCHEMA_BYTES["foxglove.FrameTransform"]),
-                (self.keys("errors"), m.schema_name(m.Errors), self._errors_schema)]
+    def channels(self) -> list[tuple[str, str, bytes, str, str]]:
+        """(topic, schema name, schema, schema encoding, message encoding) of every channel this builder writes
+        (the live server advertises them)."""
+        js = ("jsonschema", "json")
+        return [(FIELD_TOPIC, "foxglove.Grid", SCHEMA_BYTES["foxglove.Grid"], *js),
+                (FRONT_TOPIC, "foxglove.SceneUpdate", SCHEMA_BYTES["foxglove.SceneUpdate"], *js),
+                (ROBOTS_TOPIC, "foxglove.SceneUpdate", SCHEMA_BYTES["foxglove.SceneUpdate"], *js),
+                (TF_TOPIC, "foxglove.FrameTransform", SCHEMA_BYTES["foxglove.FrameTransform"], *js),
+                (self.keys("errors"), m.schema_name(m.Errors), self._errors_schema, *js)]
 
     def topics(self) -> set[str]:
         """Topics written by the views, not published on the bus (a count of bus traffic leaves them out)."""
-        return {topic for topic, _, _ in self.channels()}
+        return {c[0] for c in self.channels()}
 
     def feed(self, msg: msgspec.Struct) -> list[View]:
         """The views `msg` completes (often none)."""
@@ -268,7 +270,7 @@ class ViewBuilder:
         ts = stamp(max(0, time_ns(f.t)))
         lines = []
         if self.c0 is not None:
-            c = np.frombuffer(f.c, dtype="<f4").reshape(f.ny, f.nx)
+            c = m.unpack_grid(f.c, f.ny, f.nx)
             for cv in front_curves(c, (f.x0, f.y0, f.hx, f.hy), self.c0):
                 pts = cv.points[:-1] if cv.closed else cv.points
                 lines.append(_line(pts, Z_FRONT, self.robot_size / 4, MAGENTA, loop=cv.closed))

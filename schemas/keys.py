@@ -41,9 +41,14 @@ TABLE: dict[str, Key] = {
                 "everyone", "the run ends"),
     "truth": Key("env/truth", m.Truth, "environment", "recorder", "ground truth of step k"),
     "field": Key("env/field", m.FieldSnapshot, "environment", "recorder", "the concentration field"),
+    "flow": Key("env/flow", m.FlowSnapshot, "environment", "recorder", "the flow at the cell centres"),
     "diagnostics": Key("diagnostics", m.Diagnostic, "anyone", "recorder, plume-up", "an event worth knowing"),
     "stats": Key("stats/{name}", m.Stats, "every participant", "recorder", "what it published, last"),
     "errors": Key("analysis/errors", m.Errors, "recorder (derived)", "Foxglove", "the paper's two indices"),
+    "bench_tick": Key("bench/in/tick", m.Tick, "plume-bench bus", "barrier participants",
+                      "a bare barrier's tick (no work)"),
+    "bench_ack": Key("bench/ack/in/{i}", m.Tick, "barrier participant i", "plume-bench bus",
+                     "the participant's answer to the tick"),
     "rejected": Key("rejected", None, "recorder (derived)", "-", "payloads that were not a valid message"),
     "join": Key("clock/join", None, "coordinator (queryable)", "anyone joining",
                 "Hello in, Welcome (with the scenario) out"),
@@ -85,12 +90,12 @@ class Keys:
     def __init__(self, prefix: str = DEFAULT_PREFIX) -> None:
         self.prefix = check_prefix(prefix)
 
-    def __call__(self, name: str, **fields: object) -> str:
-        return f"{self.prefix}/{TABLE[name].template.format(**fields)}"
+    def __call__(self, row: str, /, **fields: object) -> str:
+        return f"{self.prefix}/{TABLE[row].template.format(**fields)}"
 
-    def any(self, name: str, **fields: object) -> str:
-        """The key expression of every key of `name` (fields not given become `*`): ``robot/*/in/sensors``."""
-        template = TABLE[name].template
+    def any(self, row: str, /, **fields: object) -> str:
+        """The key expression of every key of `row` (fields not given become `*`): ``robot/*/in/sensors``."""
+        template = TABLE[row].template
         for f in _FIELD.findall(template):
             fields.setdefault(f, "*")
         return f"{self.prefix}/{template.format(**fields)}"

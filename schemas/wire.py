@@ -85,6 +85,8 @@ def subset_problems(schema: dict[str, Any], where: str = "") -> list[str]:
     kind = schema.get("type")
     if isinstance(kind, list):
         return [*out, f"{at}: a list of types {kind}"]
+    if "contentEncoding" in schema and (kind != "string" or schema["contentEncoding"] != "base64"):
+        out.append(f"{at}: only base64 strings may have a contentEncoding")
     if kind in SCALARS:
         return out
     if kind == "object":
@@ -100,6 +102,8 @@ def subset_problems(schema: dict[str, Any], where: str = "") -> list[str]:
             return [*out, f"{at}: an array needs one items schema"]
         if items.get("type") == "array":
             return [*out, f"{at}: an array of arrays"]
+        if "oneOf" in items or "contentEncoding" in items:
+            return [*out, f"{at}: an array of enums or of base64 strings"]
         return out + subset_problems(items, f"{at}[]")
     return [*out, f"{at}: no type"]
 

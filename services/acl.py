@@ -8,11 +8,11 @@ router, silently for the sender; a session without credentials or with a wrong p
 
 The chain can heal: when robot i is lost, i-1 and i+1 become neighbours, and the boundary robots are linked
 to each other, so after enough losses any two robots may be neighbours. A Zenoh policy is fixed when the
-router starts, so robot i may put `robot/i/cmd` and `robot/i/to/j` for every other robot j of the run, and
-nothing else under `robot/`. The ACL makes the sender's key its identity (only robot i's credentials can put
-`robot/i/...`, and `schemas.validate` checks that the message names the same robot); which of those robots
-are *current* neighbours is enforced by the receiver, whose mailbox refuses, counts and reports a message
-from a robot that is not its neighbour in the chain in force (`services.agent.node.Mailbox.offer`).
+router starts, so robot i may put `env/in/cmd/i` and `robot/*/in/from/i` (the inbox of any robot, from i), and
+nothing else under `robot/` or `env/`. The ACL makes the sender's key its identity (only robot i's credentials
+can put `.../from/i` or `cmd/i`, and `schemas.validate` checks that the message names the same robot); which of
+those robots are *current* neighbours is enforced by the receiver, whose mailbox refuses, counts and reports a
+message from a robot that is not its neighbour in the chain in force (`services.agent.node.Mailbox.offer`).
 
 A denied message is dropped at the router without a word to the sender; with RUST_LOG set to
 `zenoh::net::routing::interceptor=trace`, the router's log (plume-up's stdout) names the user, the message
@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from schemas.keys import Keys
-from services.cli_common import UsageError
+from services.errors import UsageError
 
 INSECURE_WARNING = ("WARNING: access control is OFF for this run (--insecure): any process that reaches the router "
                     "may publish and read every key")
@@ -64,24 +64,25 @@ class Grants:
 def grants(keys: Keys, name: str, robot_ids: Sequence[int]) -> Grants:
     """Exactly what process `name` declares, puts and gets (read from the nodes; a denial would hang it)."""
     ids = list(robot_ids)
-    own = (keys.diagnostics, keys.stats(name))  # every process: its diagnostics and its final Stats
+    own = (keys("diagnostics"), keys("stats", name=name))  # every process: its diagnostics and its final Stats
     coordinator_token = (keys.alive(COORDINATOR),)  # anyone may watch the clock's token (fault handling)
+    join = (keys("join"),)  # to join the run, and to flush its last messages (a ping)
     if name == COORDINATOR:
-        return Grants(put=(keys.tick, keys.topology, keys.stop, *own),
-                      receive=(keys.env_done, keys.stop), query=(keys.env_status,),
-                      serve=(keys.scenario,), token=coordinator_token, watch=(keys.alive_all,))
+        return Grants(put=(keys("tick"), keys("start"), keys("topology"), keys("stop"), *own),
+                      receive=(keys.inbox("clock"), keys("stop")), query=(keys("status"),),
+                      serve=join, token=coordinator_token, watch=(keys.alive_all,))
     if name == ENV:
-        return Grants(put=(keys.truth, keys.field, keys.env_done, *(keys.sensors(i) for i in ids), *own),
-                      receive=(keys.tick, keys.stop, keys.topology, keys.all_cmds), query=(keys.scenario,),
-                      serve=(keys.env_status,), token=(keys.alive(ENV),), watch=coordinator_token)
+        return Grants(put=(keys("truth"), keys("field"), keys("flow"), keys("done"), keys.any("sensors"), *own),
+                      receive=(keys.inbox("env"), keys("stop"), keys("topology")), query=join,
+                      serve=(keys("status"),), token=(keys.alive(ENV),), watch=coordinator_token)
     if name == RECORDER:  # receives everything; puts a Stop only when its disk fails
-        return Grants(put=(keys.stop, *own), receive=(keys.everything,), query=(keys.scenario,),
+        return Grants(put=(keys("stop"), *own), receive=(keys.everything,), query=join,
                       token=(keys.alive(RECORDER),), watch=coordinator_token)
     rid = _robot_id(name)
     if rid not in ids:
         raise ValueError(f"{name} is not a process of a run with robots {ids}")
-    return Grants(put=(keys.cmd(rid), *(keys.to(rid, j) for j in ids if j != rid), *own),
-                  receive=(keys.sensors(rid), keys.inbox(rid), keys.topology, keys.stop), query=(keys.scenario,),
+    return Grants(put=(keys("cmd", i=rid), keys.any("neighbour", j=rid), *own),
+                  receive=(keys.inbox("robot", rid), keys("topology"), keys("stop")), query=join,
                   token=(keys.alive("robot", rid),), watch=coordinator_token)
 
 
@@ -142,14 +143,15 @@ class Tls:
 
 
 def client_config(user: str | None = None, password: str | None = None, ca_pem: bytes | None = None) -> dict:
-    """A process's zenoh configuration (JSON5 file contents): its credentials, and the CA that signed the router's
-    certificate, inline, so that the one file is all a process on another host needs besides --connect."""
-    transport: dict = {}
+    """A process's zenoh configuration (JSON5 file contents): a client, no multicast scouting, no shared memory,
+    its credentials, and the CA that signed the router's certificate, inline, so that the one file is all a
+    process on another host needs besides --connect. It is used as written (services.bus.make_config)."""
+    transport: dict = {"shared_memory": {"enabled": False}}
     if user is not None:
         transport["auth"] = {"usrpwd": {"user": user, "password": password}}
     if ca_pem is not None:
         transport["link"] = {"tls": {"root_ca_certificate_base64": base64.b64encode(ca_pem).decode()}}
-    return {"transport": transport}
+    return {"mode": "client", "scouting": {"multicast": {"enabled": False}}, "transport": transport}
 
 
 def router_inserts(users_file: Path | None, acl: dict | None, tls: Tls | None) -> tuple[tuple[str, str], ...]:

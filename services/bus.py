@@ -183,6 +183,7 @@ class Node:
 
     def close(self) -> None:
         if self.session is not None:
+            self._wake_pub = None
             self._keep.clear()
             self._inbox = None
             self.session.close()
@@ -200,16 +201,21 @@ class Node:
         self.publisher(key, schema).put(data)
 
     # -- receiving -------------------------------------------------------------------------------------
-    def listen(self, inbox: str, wake: str) -> None:
-        """Declare the process's one step-traffic subscriber on `inbox`; `wake` is a key inside it."""
-        self._inbox = self.session.declare_subscriber(inbox, zenoh.handlers.FifoChannel(INBOX_CAPACITY))
+    def listen(self, inbox: str, wake: str, capacity: int = INBOX_CAPACITY) -> None:
+        """Declare the process's one step-traffic subscriber on `inbox`; `wake` is a key inside it. Past
+        `capacity` waiting samples, zenoh stops reading this process's link until it catches up."""
+        self._inbox = self.session.declare_subscriber(inbox, zenoh.handlers.FifoChannel(capacity))
         self._wake_key = wake
         self._wake_pub = self.session.declare_publisher(wake, allowed_destination=zenoh.Locality.SESSION_LOCAL)
         self._timer = _Timer(self._wake)
 
     def _wake(self) -> None:
-        if self._wake_pub is not None:
-            self._wake_pub.put(b"")
+        pub = self._wake_pub
+        if pub is not None:
+            try:
+                pub.put(b"")
+            except zenoh.ZError:  # the session is closing: nobody is left to wake
+                pass
 
     def pending_event(self) -> str | None:
         """The key of the next posted event, without taking it (None if there is none)."""

@@ -8,41 +8,41 @@ from __future__ import annotations
 
 import argparse
 import os
-import queue
 import subprocess
 import sys
 import time
 
 from schemas import messages as m
 from schemas.keys import Keys
-from services.bus import PARENT_GONE, BusParams, Node
-
-
-def _ack_key(keys: Keys, i: int) -> str:
-    return f"{keys.prefix}/bench/ack/{i}"
+from services.bus import BusParams, Node
+from services.node import ENDINGS, block_signals, handle_signals
 
 
 def participant(i: int, params: BusParams, prefix: str) -> int:
+    """One no-op participant: the same inbox and publishers a robot has, and nothing to compute."""
     keys = Keys(prefix)
     with Node(params) as node:
-        node.subscribe(keys.tick)
-        node.subscribe(keys.stop)
-        ack = node.publisher(_ack_key(keys, i))
+        handle_signals(node)
+        node.listen(keys.inbox("bench"), keys.wake("bench"))
+        node.subscribe(keys("stop"))
+        ack = node.publisher(keys("bench_ack", i=i), m.schema_name(m.Tick))
         node.token(keys.alive("robot", i))
         while True:
-            key, data = node.inbox.get()
-            if key in (keys.stop, PARENT_GONE):
+            ev = node.recv()
+            if ev is None:
+                continue
+            key, data = ev
+            if key in ENDINGS or key == keys("stop"):
                 return 0
             ack.put(data)
 
 
 def measure(node: Node, keys: Keys, endpoint: str, n: int, ticks: int, timeout: float = 120.0) -> float:
     """Ticks per second of a bare barrier with n participant processes (started and stopped here)."""
-    q: queue.Queue = queue.Queue()
-    node.subscribe(f"{keys.prefix}/bench/ack/*", q)
+    node.listen(f"{keys.prefix}/bench/ack/in/**", f"{keys.prefix}/bench/ack/in/wake")
     alive: set[str] = set()
     node.watch_liveliness(f"{keys.prefix}/alive/robot/*", lambda k, a: (alive.add if a else alive.discard)(k))
-    env = {**os.environ, "PLUME_PARENT_PID": str(os.getpid())}  # they leave if the bench dies (services.bus)
+    env = {**os.environ, "PLUME_PARENT_PID": str(os.getpid())}  # they leave if the bench dies (services.node)
     procs = [subprocess.Popen([sys.executable, "-m", "services.coordinator.barrier", "--id", str(i),
                                "--connect", endpoint, "--prefix", keys.prefix], stdin=subprocess.DEVNULL, env=env)
              for i in range(1, n + 1)]
@@ -52,17 +52,20 @@ def measure(node: Node, keys: Keys, endpoint: str, n: int, ticks: int, timeout: 
             if time.monotonic() > end:
                 raise RuntimeError(f"only {len(alive)} of {n} barrier participants joined")
             time.sleep(0.05)
-        tick = node.publisher(keys.tick)
+        tick = node.publisher(keys("bench_tick"), m.schema_name(m.Tick))
         t0 = 0.0
         for k in range(ticks + 10):  # 10 warm-up ticks
             if k == 10:
                 t0 = time.perf_counter()
             tick.put(m.encode(m.Tick(step=k, t=0.0)))
-            for _ in range(n):
-                q.get(timeout=30)
+            got = 0
+            while got < n:
+                if node.recv(30) is None:
+                    raise RuntimeError(f"barrier tick {k}: {got} of {n} answers within 30 s")
+                got += 1
         return ticks / (time.perf_counter() - t0)
     finally:
-        node.put(keys.stop, m.encode(m.Stop(step=0, t=0.0, reason="bench done", ok=True)))
+        node.put(keys("stop"), m.encode(m.Stop(step=0, t=0.0, reason="bench done", ok=True)))
         for p in procs:
             try:
                 p.wait(timeout=10)
@@ -76,6 +79,7 @@ def main() -> int:
     p.add_argument("--connect", required=True)
     p.add_argument("--prefix", default="plume")
     a = p.parse_args()
+    block_signals()
     return participant(a.id, BusParams(connect=(a.connect,)), a.prefix)
 
 

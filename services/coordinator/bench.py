@@ -9,13 +9,13 @@
 from __future__ import annotations
 
 import argparse
-import queue
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from services.cli_common import Parser, UsageError, guarded, positive_int
+from services.cli import Parser, guarded, positive_int
+from services.errors import UsageError
 
 
 def _robot_list(s: str) -> list[int]:
@@ -39,7 +39,7 @@ def full_run_rate(n: int, steps: int, scenario: str, workdir: Path,
     from schemas.scenario import load, with_overrides  # noqa: PLC0415
     from services import acl  # noqa: PLC0415
     from services.bus import free_port, open_router  # noqa: PLC0415
-    from services.coordinator.up import Joined, start_children, stop_children  # noqa: PLC0415
+    from services.coordinator.supervise import Joined, router_limits, start_children, stop_children  # noqa: PLC0415
 
     base = load(scenario)
     sc = with_overrides(base, robots=n, t_end=base.clock.t_deploy + steps * base.clock.dt)
@@ -48,25 +48,30 @@ def full_run_rate(n: int, steps: int, scenario: str, workdir: Path,
     out = workdir / f"bench-{n}{'-acl' if secure else ''}.mcap"
     t0 = time.monotonic()
     with (acl.run_access(acl.credentials_dir(out), keys.prefix, list(range(1, n + 1)), secure=secure) as access,
-          open_router([endpoint], access.router) as node, open(out.with_suffix(".log"), "ab") as log):
-        node.subscribe(keys.tick)
-        node.subscribe(keys.stop)
+          open_router([endpoint], access.router + router_limits(n)) as node,
+          open(out.with_suffix(".log"), "ab") as log):
+        node.listen(keys.inbox("up"), keys.wake("up"))
+        node.subscribe(keys("tick"))
+        node.subscribe(keys("stop"))
         kids = start_children(sc, endpoint, keys.prefix, out, log, joined=Joined(node, keys))  # paced: 300 robots join
         marks: dict[int, float] = {}
         cpu0 = None
         try:
             while True:
-                key, data = node.inbox.get(timeout=300)
-                if key == keys.stop:
+                ev = node.recv(300)
+                if ev is None:
+                    raise RuntimeError(f"bench run with {n} robots stalled; see {out.with_suffix('.log')}")
+                key, data = ev
+                if key == keys("stop"):
                     if not m.decoder(m.Stop).decode(data).ok:
                         raise RuntimeError(f"bench run with {n} robots failed; see {out.with_suffix('.log')}")
                     break
+                if key != keys("tick"):
+                    continue
                 marks[m.decoder(m.Tick).decode(data).step] = time.perf_counter()
                 if cpu0 is None:
                     cpu0 = time.process_time()
             router_cpu = time.process_time() - cpu0
-        except queue.Empty:
-            raise RuntimeError(f"bench run with {n} robots stalled") from None
         finally:
             stop_children(kids)
     first = min(10, steps // 4)
@@ -80,12 +85,9 @@ def cpu_per_step(out: Path, keys, steps: int, router_cpu: float) -> dict[str, fl
 
     rec = read_recording(out)
     per: dict[str, float] = {"router": router_cpu}
-    for t in rec.topics:
-        if t.startswith(keys.stats("")):
-            for _, data in rec.raw(t):
-                st = m.decoder(m.Stats).decode(data)
-                role = "robots" if st.source.startswith("robot-") else st.source
-                per[role] = per.get(role, 0.0) + st.cpu_s - st.cpu_ready_s
+    for st in rec.decoded("stats", m.Stats):
+        role = "robots" if st.source.startswith("robot-") else st.source
+        per[role] = per.get(role, 0.0) + st.cpu_s - st.cpu_ready_s
     return {k: 1e3 * v / steps for k, v in per.items()}
 
 

@@ -35,6 +35,7 @@ from services.node import ENDINGS, Reporter, handle_signals
 ALIVE = "@alive"
 POLICIES = ("heal", "abort")
 FIRST_STEP_S_PER_ROBOT = 0.05  # the first step's deadline: clock.deadline plus this per robot
+STATUS_WAIT_S = 3.0            # how long the environment has to say whose command it waits for
 PACE_REPORT_S = 1.0            # real time: at most one "cannot keep pace" diagnostic per this many seconds
 
 
@@ -273,7 +274,7 @@ class Clock:
 
     def late(self, k: int) -> Late:
         """Who is late: the environment says which robots' commands it still waits for."""
-        data = self.node.query(self.keys("status"), timeout=1.0)
+        data = self.node.query(self.keys("status"), timeout=STATUS_WAIT_S)
         status = msgspec.json.decode(data) if data else None
         head = f"step {k} (t = {self.t(k):.2f} s) missed its {self.deadline_s(k):g} s deadline: "
         if status is None:

@@ -138,6 +138,8 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
             put(keys("truth"), m.Truth, truth)
             if world.field_due(k) or k == steps:
                 put(keys("field"), m.FieldSnapshot, world.snapshot(k))
+            if world.flow_due(k):
+                put(keys("flow"), m.FlowSnapshot, world.flow_snapshot(k))
             if k == steps:
                 break
             nxt: dict[int, dict[int, m.NeighbourMsg]] = {i: {} for i in world.ids}

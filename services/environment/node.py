@@ -27,6 +27,7 @@ class EnvNode:
         schema = m.schema_name
         self.truth = node.publisher(keys("truth"), schema(m.Truth))
         self.field = node.publisher(keys("field"), schema(m.FieldSnapshot))
+        self.flow = node.publisher(keys("flow"), schema(m.FlowSnapshot))
         self.done = node.publisher(keys("done"), schema(m.EnvDone))
         self.sensors = {i: node.publisher(keys("sensors", i=i), schema(m.Sensors)) for i in world.ids}
 
@@ -82,6 +83,8 @@ class EnvNode:
         self.truth.put(m.encode(truth))
         if w.field_due(k) or k == self.steps:
             self.field.put(m.encode(w.snapshot(k)))
+        if w.flow_due(k):
+            self.flow.put(m.encode(w.flow_snapshot(k)))
         if k < self.steps:
             for s in sensors:
                 self.sensors[s.id].put(m.encode(s))

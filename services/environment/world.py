@@ -16,7 +16,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from schemas.messages import Command, FieldSnapshot, Sensors, Truth, Vec2
+from schemas.messages import Command, FieldSnapshot, FlowSnapshot, Sensors, Truth, Vec2, pack_grid
 from schemas.scenario import Deploy, Scenario, ScenarioError
 from services.environment.flow import make_flow
 from services.environment.grid import Grid
@@ -144,7 +144,17 @@ class World:
         every = max(1, round(self.sc.clock.field_every / self.dt))
         return k % every == 0
 
+    def flow_due(self, k: int) -> bool:
+        """The flow goes out at step 0, and with each field snapshot when it evolves."""
+        return k == 0 or (not self.sc.flow.steady and self.sc.flow.kind == "navier-stokes" and self.field_due(k))
+
+    def flow_snapshot(self, k: int) -> FlowSnapshot:
+        g = self.grid
+        u, v = self.flow.velocity().at_centers()
+        return FlowSnapshot(step=k, t=self.step_time(k), x0=g.x0, y0=g.y0, hx=g.hx, hy=g.hy, nx=g.nx, ny=g.ny,
+                            u=pack_grid(u), v=pack_grid(v))
+
     def snapshot(self, k: int) -> FieldSnapshot:
         g = self.grid
         return FieldSnapshot(step=k, t=self.step_time(k), x0=g.x0, y0=g.y0, hx=g.hx, hy=g.hy, nx=g.nx, ny=g.ny,
-                             c=np.ascontiguousarray(self.c, dtype="<f4").tobytes())
+                             c=pack_grid(self.c))

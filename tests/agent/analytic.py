@@ -4,10 +4,10 @@ Each field satisfies the advection-diffusion equation (1), ``dc/dt + v^T grad c 
 so the front dynamics (9) the observer relies on holds without discretisation error. `sample` takes
 positions of shape (n, 2) and returns c (n,), grad_c (n, 2), laplacian_c (n,), v (n, 2).
 
-`simulate` closes the loop the way the real system does: every robot is an `AgentModel` (the same code as
-in the robot processes), messages of step k-1 are delivered at step k (the bus's one-step delay), and the
-world integrates the kinematics (2) with the body-frame command: ``x_{k+1} = x_k + dt R(theta_k) tau_k``,
-``theta_{k+1} = theta_k + dt r_k``.
+`simulate` closes the loop the way the real system does: every robot is a `services.agent.robot.Robot`
+around a controller (the same code as in the robot processes; the paper's by default), messages of step k-1
+are delivered at step k (the bus's one-step delay), and the world integrates the kinematics (2) with the
+body-frame command: ``x_{k+1} = x_k + dt R(theta_k) tau_k``, ``theta_{k+1} = theta_k + dt r_k``.
 """
 
 from __future__ import annotations
@@ -19,9 +19,10 @@ from typing import Protocol
 
 import numpy as np
 
-from schemas.messages import NeighbourMsg, Sensors
-from schemas.scenario import Control
-from services.agent.model import AgentModel
+from schemas.messages import NeighbourMsg, Sensors, Vec2
+from schemas.scenario import Control, Robots
+from services.agent.controller import load
+from services.agent.robot import Robot
 
 Sample = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
@@ -143,13 +144,16 @@ class Run:
 
 
 def simulate(field: Field, control: Control, *, dt: float, k: float, x0: np.ndarray, steps: int,
-             theta0: Sequence[float] | None = None, t0: float = 0.0) -> Run:
-    """Run `steps` steps of len(x0) AgentModels in one chain (ids 0..n-1 in the order of x0)."""
+             theta0: Sequence[float] | None = None, t0: float = 0.0, controller: str = "paper",
+             params: dict | None = None) -> Run:
+    """Run `steps` steps of len(x0) robots running `controller` in one chain (ids 1..n in the order of x0)."""
     x = np.array(x0, dtype=float).reshape(-1, 2)
     n = len(x)
     theta = np.zeros(n) if theta0 is None else np.array(theta0, dtype=float)
-    ids = list(range(n))
-    agents = [AgentModel(i, control, dt, k) for i in ids]
+    ids = list(range(1, n + 1))
+    spec = load(controller)
+    robots = Robots(count=n, control=control, params=params or {})
+    agents = [Robot(i, spec, spec.make(i, robots, k, dt)) for i in ids]
     for a in agents:
         a.set_topology(ids, 0)
     xs, thetas, cs, x_hats = [x], [theta], [], [x]
@@ -164,26 +168,32 @@ def simulate(field: Field, control: Control, *, dt: float, k: float, x0: np.ndar
             inbox[m.receiver][m.sender] = m
         outbox = []
         cmds = []
-        for i, a in enumerate(agents):
-            s = Sensors(step=step, t=t, id=i, x=(float(x[i, 0]), float(x[i, 1])), theta=float(theta[i]),
-                        c=float(c[i]), grad_c=(float(g[i, 0]), float(g[i, 1])), laplacian_c=float(lap[i]),
-                        v=(float(v[i, 0]), float(v[i, 1])))
-            cmd, msgs = a.step(s, inbox[i])
+        for j, a in enumerate(agents):
+            i = ids[j]
+            s = Sensors(step=step, t=t, id=i, x=Vec2(float(x[j, 0]), float(x[j, 1])), theta=float(theta[j]),
+                        c=float(c[j]), grad_c=Vec2(float(g[j, 0]), float(g[j, 1])), laplacian_c=float(lap[j]),
+                        v=Vec2(float(v[j, 0]), float(v[j, 1])))
+            cmd, msgs = a.step(s, {q: inbox[i][q] for q in a.expects(step)})
             cmds.append(cmd)
             outbox.extend(msgs)
-        tau = np.array([cm.tau for cm in cmds])
+        tau = np.array([(cm.tau.x, cm.tau.y) for cm in cmds])
         r = np.array([cm.r for cm in cmds])
         cth, sth = np.cos(theta), np.sin(theta)
         x = x + dt * np.stack([cth * tau[:, 0] - sth * tau[:, 1], sth * tau[:, 0] + cth * tau[:, 1]], axis=1)
         theta = theta + dt * r
         xs.append(x)
         thetas.append(theta)
-        x_hats.append(np.array([cm.x_hat for cm in cmds]))
+        x_hats.append(np.array([_xy(cm.telemetry.get("x_hat"), x[j]) for j, cm in enumerate(cmds)]))
         for f, values in per_step.items():
-            values.append([getattr(cm, f) for cm in cmds])
+            values.append([(cm.tau.x, cm.tau.y) if f == "tau" else _xy(cm.telemetry.get(f), None) if f == "u"
+                           else cm.telemetry.get(f) for cm in cmds])
     cs.append(field.sample(x, t0 + steps * dt)[0])
     return Run(t=t0 + dt * np.arange(steps + 1), x=np.array(xs), theta=np.array(thetas), c=np.array(cs),
                x_hat=np.array(x_hats), **{f: np.array(vals) for f, vals in per_step.items()})
+
+
+def _xy(v: dict | None, default):
+    return default if v is None else (v["x"], v["y"])
 
 
 def formation_error(x: np.ndarray) -> float:

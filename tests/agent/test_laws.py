@@ -94,7 +94,7 @@ def test_printed_18_repels_and_default_attracts():
     t = laws.tangent(g)
     x_other = np.array([0.0, 0.0])
     x_i = x_other + 0.5 * t  # robot i is ahead of its partner along t
-    paper = laws.k4_boundary(x_i, x_other, g, 20.0, law="paper")
+    paper = laws.k4_boundary(x_i, x_other, g, 20.0, "printed")
     default = laws.k4_boundary(x_i, x_other, g, 20.0)
     assert paper == pytest.approx(10.0)  # moves on along +t: away from the partner
     assert default == pytest.approx(-10.0)  # back towards it
@@ -108,7 +108,7 @@ def test_printed_19c_equals_default_on_a_straight_front_only():
     xs = [np.array([0.0, 1.0]), np.array([1.5, 1.0]), np.array([2.0, 1.0])]  # on the front, unevenly
     for shift in (np.zeros(2), np.array([50.0, 50.0])):
         p, i, q = (x + shift for x in xs)
-        paper = laws.k4_follower(p, a, i, g, q, a, k5, law="paper")
+        paper = laws.k4_follower(p, a, i, g, q, a, k5, "printed")
         default = laws.k4_follower(p, a, i, g, q, a, k5)
         assert paper == pytest.approx(default, rel=1e-12, abs=1e-12)
         assert default == pytest.approx(k5 * ((p - i) + (q - i)) @ laws.tangent(g))
@@ -122,7 +122,7 @@ def test_printed_19c_equals_default_on_a_straight_front_only():
         x = pts + np.asarray(shift)
         _, gs, _, _ = f.sample(x, 0.0)
         args = (x[0], laws.A @ gs[0], x[1], gs[1], x[2], laws.A @ gs[2], k5)
-        got[shift] = (laws.k4_follower(*args, law="paper"), laws.k4_follower(*args))
+        got[shift] = (laws.k4_follower(*args, follower="printed"), laws.k4_follower(*args))
     default = got[(0.0, 0.0)][1]
     assert default < 0  # the middle robot is nearer robot i+1: it moves back along t
     assert got[(50.0, 50.0)][1] == pytest.approx(default, rel=1e-9)

@@ -15,15 +15,46 @@ def test_builtin_scenarios_load(name):
     assert sc.clock.steps > 0
 
 
-def test_paper_scenarios_follow_the_paper():
-    single, multi = scn.load("paper-single"), scn.load("paper-multi")
+def test_paper_scenarios_carry_the_printed_values():
+    """Section V: every value the paper prints, as printed (expected values typed in from the paper)."""
+    single, multi, lid = scn.load("paper-single"), scn.load("paper-multi"), scn.load("paper-lid")
     assert single.plume.sources == multi.plume.sources == ((13.0, 3.0), (7.0, 7.0))
-    assert single.plume.source_c == 3.0 and single.plume.k == 0.5
+    assert single.plume.source_c == 3.0 and single.plume.k == 0.5 and multi.plume.k == 0.5
     c1, cn = single.robots.control, multi.robots.control
     assert (c1.c0, c1.k4, c1.k3, c1.k6, single.clock.t_deploy) == (0.3, 6.0, 5.0, 5.0, 2.0)
-    assert (cn.c0, cn.k4, cn.k3, cn.k6, cn.k7, cn.l_dis, cn.t_switch) == (0.1, 3.0, 5.0, 5.0, 20.0, 2.0, 6.0)
-    assert cn.k5 == 10.0  # the paper has 5; the README says why and how to run with it
-    assert multi.robots.count == 30 and multi.clock.t_end == 12.0
+    assert (cn.c0, cn.k4, cn.k3, cn.k5, cn.k6, cn.k7, cn.l_dis, cn.t_switch) == (0.1, 3.0, 5.0, 5.0, 5.0, 20.0, 2.0,
+                                                                                6.0)
+    assert multi.robots.count == 30 and (multi.clock.t_deploy, multi.clock.t_end) == (2.0, 12.0)
+    assert (lid.flow.u_north, lid.flow.u_south, lid.flow.v_east, lid.flow.v_west) == (1.0, 0.0, 0.0, 0.0)
+    assert (multi.flow.u_north, multi.flow.u_south, multi.flow.v_east, multi.flow.v_west) == (1.0, -1.0, -1.0, 1.0)
+
+
+def _leaves(obj, path=""):
+    """Dotted paths of every value of a scenario (the defaults included)."""
+    if isinstance(obj, dict) and obj and path not in ("paper", "ours", "robots.params", "robots.controllers"):
+        for k, v in obj.items():
+            yield from _leaves(v, f"{path}.{k}" if path else k)
+    else:
+        yield path
+
+
+@pytest.mark.parametrize("name", ["paper-single", "paper-multi", "paper-lid"])
+def test_every_value_of_a_paper_scenario_is_the_papers_or_marked_as_ours(name):
+    """A reader must see where each value comes from: the paper (where) or us (why), never neither, never both."""
+    sc = scn.load(name)
+    paper, ours = set(sc.paper), set(sc.ours)
+    assert not paper & ours, f"both the paper's and ours: {paper & ours}"
+
+    def covered(leaf: str, marks: set[str]) -> bool:
+        return any(leaf == k or leaf.startswith(k + ".") for k in marks)
+
+    import msgspec
+
+    leaves = list(_leaves(msgspec.to_builtins(sc)))
+    unmarked = [f for f in leaves if not covered(f, paper | ours)]
+    assert unmarked == []
+    names_nothing = [k for k in paper | ours if not any(f == k or f.startswith(k + ".") for f in leaves)]
+    assert names_nothing == []
 
 
 BAD = [
@@ -32,7 +63,8 @@ BAD = [
     ('name = "x"\n[plume]\nsources = [[30.0, 3.0]]\n', "plume.sources[0]"),
     ('name = "x"\n[clock]\ndt = 0\n', "clock.dt"),
     ('name = "x"\n[robots]\ncount = -1\n', "robots.count"),
-    ('name = "x"\n[robots.control]\nlaw = "fast"\n', "robots.control.law"),
+    ('name = "x"\n[robots.control]\nfollower = "fast"\n', "robots.control.follower"),
+    ('name = "x"\n[robots]\ncount = 3\ncontrollers = {"7" = "paper"}\n', "robots.controllers"),
     ('name = "x"\n[clock]\nt_deploy = 5.0\nt_end = 2.0\n', "clock.t_end"),
     ('name = "x"\n[plume\n', "not valid TOML"),
     ('[plume]\nk = 1.0\n', "name"),
@@ -55,8 +87,8 @@ def test_missing_file_is_refused():
 
 
 def test_overrides_are_validated():
-    sc = scn.with_overrides(scn.load("paper-multi"), robots=5, law="paper", seed=3, t_end=4.0)
-    assert (sc.robots.count, sc.robots.control.law, sc.seed, sc.clock.t_end) == (5, "paper", 3, 4.0)
+    sc = scn.with_overrides(scn.load("paper-multi"), robots=5, controller="paper-printed", seed=3, t_end=4.0)
+    assert (sc.robots.count, sc.robots.controller, sc.seed, sc.clock.t_end) == (5, "paper-printed", 3, 4.0)
     with pytest.raises(scn.ScenarioError, match=r"clock\.t_end"):
         scn.with_overrides(scn.load("paper-multi"), t_end=1.0)
 

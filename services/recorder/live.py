@@ -10,10 +10,9 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from recordings.views import View
+from recordings.mcap_io import View
 
 DEFAULT_PORT = 8765  # Foxglove's default
-JSON, JSONSCHEMA = "json", "jsonschema"
 
 
 class LiveError(Exception):
@@ -27,7 +26,7 @@ class LiveViews:
     for a client that cannot keep up, so a slow viewer never slows the recording or the run.
     """
 
-    def __init__(self, channels: Iterable[tuple[str, str, bytes]], port: int = DEFAULT_PORT,
+    def __init__(self, channels: Iterable[tuple[str, str, bytes, str, str]], port: int = DEFAULT_PORT,
                  host: str = "127.0.0.1", name: str = "plume-cosim") -> None:
         try:
             import foxglove  # noqa: PLC0415  (only a recorder serving live views needs it)
@@ -39,10 +38,10 @@ class LiveViews:
         except RuntimeError as e:
             raise LiveError(f"cannot serve the live view on {host}:{port}: {e}") from None
         self.host, self.port = host, self._server.port
-        self._channels = {topic: foxglove.Channel(topic, schema=foxglove.Schema(name=schema_name, encoding=JSONSCHEMA,
+        self._channels = {topic: foxglove.Channel(topic, schema=foxglove.Schema(name=name, encoding=schema_encoding,
                                                                                  data=schema),
-                                                  message_encoding=JSON, context=self._ctx)
-                          for topic, schema_name, schema in channels}
+                                                  message_encoding=message_encoding, context=self._ctx)
+                          for topic, name, schema, schema_encoding, message_encoding in channels}
 
     @property
     def url(self) -> str:

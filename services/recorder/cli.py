@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import sys
+import tempfile
 from pathlib import Path
 
-from services.cli_common import EXIT_USAGE, Parser, UsageError, guarded
+from services.cli import Parser, guarded
+from services.errors import EXIT_USAGE, UsageError
 
 
 def _port(s: str) -> int:
@@ -20,11 +22,14 @@ def _port(s: str) -> int:
     return v
 
 
-def recover_main(broken: Path, fixed: Path) -> int:
+def recover_main(broken: Path, fixed: Path, force: bool = False) -> int:
     """Print one line: what was recovered (exit 0), or why nothing could be (exit 2)."""
     from recordings.mcap_io import RecordingError  # noqa: PLC0415
     from recordings.recover import recover  # noqa: PLC0415
 
+    if fixed.exists() and not force and fixed.resolve() != broken.resolve():
+        print(f"plume-record: {fixed} exists: give --force to overwrite it", file=sys.stderr)
+        return EXIT_USAGE
     try:
         r = recover(broken, fixed)
     except RecordingError as e:
@@ -38,15 +43,17 @@ def recover_main(broken: Path, fixed: Path) -> int:
 
 
 def record_main(argv: list[str] | None = None) -> int:
-    from recordings import recorder  # noqa: PLC0415
-    from services.bus import BusParams, port_free  # noqa: PLC0415
-    from services.nodes_cli import add_node_args, resolve_scenario  # noqa: PLC0415
+    from services.cli import add_node_args, bus_params, scenario_resolver  # noqa: PLC0415
+    from services.node import block_signals, setup_logging  # noqa: PLC0415
 
+    block_signals()
+    setup_logging()
     p = Parser(prog="plume-record", description="Record every message of a run, unchanged, to an MCAP file "
                                                 "(a channel per key expression, with its schema), with Foxglove "
                                                 "views of the run; or rewrite a recording cut short as a "
                                                 "complete file (--recover).")
     p.add_argument("--out", "-o", type=Path, default=None, metavar="PATH.mcap", help="the recording (required)")
+    p.add_argument("--force", "-f", action="store_true", help="overwrite --out if it exists")
     p.add_argument("--recover", nargs=2, type=Path, default=None, metavar=("BROKEN.mcap", "FIXED.mcap"),
                    help="copy every readable message, schema and metadata record of BROKEN into a complete "
                         "FIXED, say how many, and exit (no bus)")
@@ -59,23 +66,33 @@ def record_main(argv: list[str] | None = None) -> int:
     add_node_args(p)
     a = p.parse_args(argv)
     if a.recover is not None:
-        return recover_main(*a.recover)
+        return recover_main(*a.recover, force=a.force)
     if a.out is None:
         p.error("the following arguments are required: --out/-o (or --recover BROKEN FIXED)")
 
     def body() -> int:
-        if a.out.exists() and a.out.is_dir():
-            raise UsageError(f"--out {a.out} is a directory")
-        try:
-            a.out.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise UsageError(f"cannot write the recording {a.out}: {e.strerror or e}") from None
-        recorder.open_output(a.out).close()  # before the scenario wait: a bad path fails at once
+        from services.bus import port_free  # noqa: PLC0415
+        from services.recorder import node  # noqa: PLC0415
+
+        check_writable(a.out, a.force)
         if a.foxglove_port and not port_free(a.foxglove_host, a.foxglove_port):
             raise UsageError(f"--foxglove-port {a.foxglove_port}: the port is in use on {a.foxglove_host}")
-        params = BusParams.from_args(a)
-        sc = resolve_scenario(a, params)
-        return recorder.run(sc, a.out, params, a.prefix, command=["plume-record", *(argv or sys.argv[1:])],
-                            live_port=a.foxglove_port, live_host=a.foxglove_host, views=not a.no_views)
+        return node.run(None, a.out, bus_params(a), a.prefix, command=["plume-record", *(argv or sys.argv[1:])],
+                        live_port=a.foxglove_port, live_host=a.foxglove_host, views=not a.no_views, wait=a.wait,
+                        resolve=scenario_resolver(a))
 
     return guarded(body)
+
+
+def check_writable(out: Path, force: bool) -> None:
+    """UsageError (one line) unless `out` can be created here (and does not exist, or `force`)."""
+    if out.is_dir():
+        raise UsageError(f"--out {out} is a directory")
+    if out.exists() and not force:
+        raise UsageError(f"--out {out} exists: give --force to overwrite it")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out.parent, prefix=".plume-"):
+            pass
+    except OSError as e:
+        raise UsageError(f"cannot write the recording {out}: {e.strerror or e}") from None

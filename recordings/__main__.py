@@ -1,3 +1,0 @@
-from recordings.cli import record_main
-
-raise SystemExit(record_main())

@@ -1,0 +1,3 @@
+from services.recorder.cli import record_main
+
+raise SystemExit(record_main())
