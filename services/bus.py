@@ -222,21 +222,24 @@ class Node:
         return self._events[0][0] if self._events else None
 
     def post(self, key: str, data: bytes = b"") -> None:
-        """Hand an event to the node's thread (from any thread): `recv` returns it before the inbox's samples."""
+        """Hand an event to the node's thread (from any thread): `recv` returns it after the samples already in."""
         self._events.append((key, data))
         self._wake()
 
     def recv(self, timeout: float | None = None) -> tuple[str, bytes] | None:
-        """The next event or sample (key, payload); None when `timeout` seconds pass without one."""
+        """The next sample or event (key, payload); None when `timeout` seconds pass without one. Samples that have
+        arrived come before events posted later (a Stop already received before the coordinator's token goes)."""
         deadline = math.inf if timeout is None else time.monotonic() + timeout
         if self._timer is not None and timeout is not None:
             self._timer.arm(deadline)
+        if self._inbox is None:
+            raise RuntimeError("Node.recv before Node.listen")
         while True:
-            if self._events:
-                return self._events.popleft()
-            if self._inbox is None:
-                raise RuntimeError("Node.recv before Node.listen")
-            s = self._inbox.recv()
+            s = self._inbox.try_recv()  # what has arrived comes before the events posted since
+            if s is None:
+                if self._events:
+                    return self._events.popleft()
+                s = self._inbox.recv()
             key = str(s.key_expr)
             if key == self._wake_key:
                 if not self._events and time.monotonic() >= deadline:

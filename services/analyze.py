@@ -1,12 +1,12 @@
 """plume-analyze: the paper's two indices from a recording, as a table, JSON, CSV or a figure.
 
-Exit status 0 on success (also for a recording cut short, which is analysed as far as it goes),
-2 for input that cannot be analysed, with one line on stderr.
+Exit status 0 on success (also for a recording cut short, which is analysed as far as it goes); with
+`--compare`, 1 when the two recordings' /truth bytes differ (Stats and diagnostics always differ between runs
+and do not count), so it can gate a script; 2 for input that cannot be analysed, with one line on stderr.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from typing import TextIO
@@ -15,13 +15,16 @@ import msgspec
 
 from recordings.analyze import Analysis, analyze, compare, compare_table, table, to_dict, truncation_line, write_csv
 from recordings.mcap_io import RecordingError, read_recording
+from services.errors import EXIT_DIFFER
 
 PROG = "plume-analyze"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=PROG, description="Tracking and formation errors (paper Section V.C) "
-                                 "of a plume-cosim MCAP recording.")
+    from services.cli import Parser  # noqa: PLC0415
+
+    ap = Parser(prog=PROG, description="Tracking and formation errors (paper Section V.C) of a plume-cosim MCAP "
+                                       "recording; with --compare, whether two runs' ground truth is identical.")
     ap.add_argument("path", metavar="PATH.mcap", help="the recording")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     ap.add_argument("--csv", metavar="FILE", help="write the per-step series as CSV")
@@ -71,7 +74,7 @@ def run(path: str, *, as_json: bool = False, csv: str | None = None, plot: str |
         out.write(table(a) + "\n")
         if b is not None and cmp is not None:
             out.write("\n" + compare_table(a, b, cmp) + "\n")
-    return 0
+    return EXIT_DIFFER if cmp is not None and not cmp["truth_identical"] else 0
 
 
 def main(argv: list[str] | None = None) -> int:
