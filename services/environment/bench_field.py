@@ -1,15 +1,18 @@
-"""Benchmark "field physics": one tick of (1) by `Transport.step` against py-pde, side by side.
+"""Benchmark "field physics": one tick of (1) by `Transport.step`, numba and numpy backends, against py-pde.
 
-Both solve ``dc/dt = k laplacian c - v . grad c`` on the paper grid (200 x 100 cells on [0, 20] x [0, 10],
+All solve ``dc/dt = k laplacian c - v . grad c`` on the paper grid (200 x 100 cells on [0, 20] x [0, 10],
 k = 0.5, tick dt = 0.01) in a closed box stirred by one steady vortex of speed ~1, built from a stream function
 on the grid nodes (so its discrete divergence is zero to round-off and it does not depend on the flow solver).
 No sources, so that the equation is the same on both sides.
 
-- ours: MUSCL-MC finite volumes with SSP-RK(s, 2), the sub-steps and stages chosen by `Transport.plan`;
+- ours: MUSCL-MC finite volumes with SSP-RK(s, 2), the sub-steps and stages chosen by `Transport.plan`, once by
+  the fused numba kernels (the default backend) and once by the numpy reference; the two must agree bit for bit;
 - py-pde: its numba-compiled explicit Euler stepper with central differences (`pde.PDE` with the centre-averaged
   velocity as constant fields, zero-flux boundaries), the tick split into the equal steps its diffusive limit
-  ``h^2 / (4 k)`` needs (with the same safety factor as ours). Its numba compilation is done before timing.
+  ``h^2 / (4 k)`` needs (with the same safety factor as ours).
 
+Numba compilation (ours: the kernels' import, compiled or loaded from numba's cache; py-pde: its stepper) is done
+before timing and printed; `--cold` also compiles our kernels in a fresh process with an empty cache.
 Each repeat times `--ticks` ticks of each solver in turn; the table gives the medians over `--repeats`.
 py-pde is the optional "bench" extra: without it, one line says so and the exit code is 2.
 """
@@ -18,6 +21,10 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable
 
@@ -28,17 +35,25 @@ from services.environment.grid import FaceVelocity, Grid
 from services.environment.transport import CFL, Transport
 
 
+def from_stream_function(grid: Grid, psi: np.ndarray) -> FaceVelocity:
+    """The face velocity of a stream function psi (ny + 1, nx + 1) on the grid nodes.
+
+    u = d psi / dy and v = -d psi / dx as differences along each face, so the discrete divergence of every cell
+    cancels to round-off; psi constant on the boundary makes the normal velocity of every wall zero.
+    """
+    return FaceVelocity(grid, np.diff(psi, axis=0) / grid.hy, -np.diff(psi, axis=1) / grid.hx)
+
+
 def vortex(grid: Grid, speed: float) -> FaceVelocity:
     """One closed-box vortex, psi = A sin(pi x / Lx) sin(pi y / Ly) on the nodes, max |u| = speed.
 
-    u = d psi / dy and v = -d psi / dx as differences along each face: zero discrete divergence, zero normal
-    velocity on the walls (psi = 0 there).
+    psi is set to exactly 0 on the boundary, so the walls pass nothing.
     """
     lx, ly = grid.x1 - grid.x0, grid.y1 - grid.y0
     psi = (speed * ly / np.pi) * np.outer(np.sin(np.pi * (grid.yf - grid.y0) / ly),
                                           np.sin(np.pi * (grid.xf - grid.x0) / lx))
     psi[0, :] = psi[-1, :] = psi[:, 0] = psi[:, -1] = 0.0
-    return FaceVelocity(grid, np.diff(psi, axis=0) / grid.hy, -np.diff(psi, axis=1) / grid.hx)
+    return from_stream_function(grid, psi)
 
 
 def initial_field(grid: Grid) -> np.ndarray:
@@ -58,14 +73,37 @@ def _median_ms(step: Callable[[], None], ticks: int, repeats: int) -> list[float
 
 
 class _Ours:
-    def __init__(self, grid: Grid, k: float, vel: FaceVelocity, dt: float) -> None:
-        self.transport = Transport(grid, Plume(k=k))
+    def __init__(self, grid: Grid, k: float, vel: FaceVelocity, dt: float, backend: str) -> None:
+        self.transport = Transport(grid, Plume(k=k), backend=backend)
         self.vel, self.dt = vel, dt
         self.c = initial_field(grid)
         self.n, self.s = self.transport.plan(vel, dt)
 
     def tick(self) -> None:
         self.c = self.transport.step(self.c, self.vel, self.dt)
+
+
+def _kernel_source() -> str:
+    """How the numba kernels of this process were obtained: "compiled" or "loaded from the cache"."""
+    from services.environment import kernels  # noqa: PLC0415
+
+    hits = sum(kernels.stage.stats.cache_hits.values())
+    return "loaded from numba's cache" if hits else "compiled"
+
+
+def cold_compile_s() -> tuple[float, float]:
+    """(wall, CPU) seconds a fresh interpreter spends importing, and so compiling, the kernels with an empty cache.
+
+    Timed in the child after its numba import; the cache goes to a temporary NUMBA_CACHE_DIR, so the one next to
+    the sources is left as it is. The CPU time is the figure to trust on a loaded machine.
+    """
+    code = ("import time, numba; t, p = time.perf_counter(), time.process_time(); "
+            "import services.environment.kernels; print(time.perf_counter() - t, time.process_time() - p)")
+    with tempfile.TemporaryDirectory() as d:
+        env = {**os.environ, "NUMBA_CACHE_DIR": d}
+        out = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True)
+    wall, cpu = out.stdout.split()[-2:]
+    return float(wall), float(cpu)
 
 
 class _PyPDE:
@@ -92,29 +130,36 @@ class _PyPDE:
 
 def run(*, nx: int = 200, ny: int = 100, dt: float = 0.01, k: float = 0.5, speed: float = 1.0,
         ticks: int = 20, repeats: int = 7, agree_time: float = 1.0) -> dict:
-    """Time both solvers; returns the figures `main` prints. Needs py-pde (ImportError otherwise)."""
+    """Time the three solvers; returns the figures `main` prints. Needs py-pde (ImportError otherwise)."""
     import pde  # noqa: PLC0415  (optional dependency, the "bench" extra)
 
     grid = Grid(0.0, 20.0, 0.0, 10.0, nx, ny)
     vel = vortex(grid, speed)
-    ours = _Ours(grid, k, vel, dt)
+    t0 = time.perf_counter()
+    ours = _Ours(grid, k, vel, dt, "numba")             # imports the kernels: compiles, or loads the cache
+    ours.tick()
+    numba_s = time.perf_counter() - t0
+    numpy = _Ours(grid, k, vel, dt, "numpy")
     t0 = time.perf_counter()
     ref = _PyPDE(pde, grid, k, vel, dt)                 # builds and numba-compiles the stepper
     ref.tick()
     compile_s = time.perf_counter() - t0
-    ours.tick()
-    # warm-up and check: advanced from the same start over `agree_time`, how far apart the two land
+    numpy.tick()
+    # warm-up and check: advanced from the same start over `agree_time`, how far apart the solvers land
     for _ in range(round(agree_time / dt) - 1):
         ours.tick()
+        numpy.tick()
         ref.tick()
     diff = float(np.linalg.norm(ours.c - ref.c) / np.linalg.norm(ref.c))
-    ours_ms, ref_ms = [], []
+    solvers = {"numba": ours, "numpy": numpy, "pypde": ref}
+    ms: dict[str, list[float]] = {name: [] for name in solvers}
     for _ in range(repeats):
-        ours_ms += _median_ms(ours.tick, ticks, 1)
-        ref_ms += _median_ms(ref.tick, ticks, 1)
+        for name, solver in solvers.items():
+            ms[name] += _median_ms(solver.tick, ticks, 1)
     return {"grid": (nx, ny), "dt": dt, "k": k, "speed": speed, "ticks": ticks, "repeats": repeats,
-            "ours_ms": float(np.median(ours_ms)), "pypde_ms": float(np.median(ref_ms)),
+            **{f"{name}_ms": float(np.median(v)) for name, v in ms.items()},
             "ours_plan": (ours.n, ours.s), "pypde_steps": ref.n, "compile_s": compile_s,
+            "numba_s": numba_s, "numba_source": _kernel_source(), "identical": bool(np.array_equal(ours.c, numpy.c)),
             "agree_time": agree_time, "rel_l2_difference": diff, "pypde_version": pde.__version__}
 
 
@@ -128,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--speed", type=float, default=1.0, help="vortex speed (default 1)")
     p.add_argument("--ticks", type=int, default=20, help="ticks per timed repeat (default 20)")
     p.add_argument("--repeats", type=int, default=7, help="repeats; the median is shown (default 7)")
+    p.add_argument("--cold", action="store_true",
+                   help="also time compiling our kernels with an empty numba cache, in a fresh process")
     a = p.parse_args(argv)
     try:
         import pde  # noqa: F401, PLC0415
@@ -138,19 +185,29 @@ def main(argv: list[str] | None = None) -> int:
     r = run(nx=a.nx, ny=a.ny, dt=a.dt, k=a.k, speed=a.speed, ticks=a.ticks, repeats=a.repeats)
     n, s = r["ours_plan"]
     print(f"field step: {a.nx} x {a.ny} cells, dt = {a.dt}, k = {a.k}, vortex |v| <= {a.speed}; "
-          f"median of {a.repeats} x {a.ticks} ticks (py-pde {r['pypde_version']} compiled in {r['compile_s']:.1f} s)")
+          f"median of {a.repeats} x {a.ticks} ticks")
+    print(f"numba: our kernels {r['numba_source']} and first tick in {r['numba_s']:.2f} s; "
+          f"py-pde {r['pypde_version']} stepper compiled in {r['compile_s']:.1f} s (neither is timed below)")
+    ours = f"MUSCL-MC FV, SSP-RK({s},2) x {n}"
     rows = [("solver", "scheme per tick", "rhs evals", "ms/step"),
-            ("ours (numpy)", f"MUSCL-MC FV, SSP-RK({s},2) x {n}", str(n * s), f"{r['ours_ms']:.3f}"),
+            ("ours (numba)", ours, str(n * s), f"{r['numba_ms']:.3f}"),
+            ("ours (numpy)", ours, str(n * s), f"{r['numpy_ms']:.3f}"),
             ("py-pde (numba)", f"central FD, Euler x {r['pypde_steps']}", str(r["pypde_steps"]),
              f"{r['pypde_ms']:.3f}")]
     widths = [max(len(row[i]) for row in rows) for i in range(4)]
     for row in rows:
         cells = [cell.ljust(w) for cell, w in zip(row[:3], widths[:3], strict=True)]
         print("  ".join([*cells, row[3].rjust(widths[3])]))
-    print(f"ratio ours / py-pde: {r['ours_ms'] / r['pypde_ms']:.2f}")
-    print(f"after {r['agree_time']:g} s from the same start: relative L2 difference of the two fields "
+    print(f"speed-up numpy / numba: {r['numpy_ms'] / r['numba_ms']:.2f}; "
+          f"ratio numba / py-pde: {r['numba_ms'] / r['pypde_ms']:.2f}; "
+          f"numpy / py-pde: {r['numpy_ms'] / r['pypde_ms']:.2f}")
+    print(f"after {r['agree_time']:g} s from the same start: numba and numpy fields "
+          f"{'bit-identical' if r['identical'] else 'DIFFERENT'}; relative L2 difference to py-pde "
           f"{r['rel_l2_difference']:.2e}")
-    return 0
+    if a.cold:
+        wall, cpu = cold_compile_s()
+        print(f"cold start: compiling our kernels with an empty numba cache took {wall:.2f} s ({cpu:.2f} s CPU)")
+    return 0 if r["identical"] else 1
 
 
 if __name__ == "__main__":

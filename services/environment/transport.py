@@ -28,11 +28,16 @@ conserved to round-off.
 Sources: every cell whose centre lies within `source_radius` of a source point, and always the cell containing
 the point, is reset to `source_c` after every Runge-Kutta stage of every sub-step (a Dirichlet condition imposed
 by reset, as the paper's "fixed value of the concentration at sources").
+
+Backends: ``Transport(grid, plume, backend="numba")`` (the default) runs each tick in the fused kernels of
+`services.environment.kernels`; ``backend="numpy"`` runs the numpy code below, the reference. Both do the same
+floating-point operations in the same order and give bit-identical fields.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -43,6 +48,8 @@ from services.environment.grid import FaceVelocity, Grid
 CFL = 0.9
 #: most stages of SSP-RK(s, 2) per sub-step; more stages buy little and let the time error grow.
 MAX_STAGES = 5
+#: the implementations of `Transport.step` and `Transport.rate`; the first is the default.
+BACKENDS = ("numba", "numpy")
 
 
 class _Fluxes:
@@ -107,6 +114,29 @@ class _Fluxes:
         return f
 
 
+def _kernels():
+    """The numba kernels, imported on first use: the numpy backend needs no numba, and its import and the
+    kernels' compilation (or cache load) are paid by the first numba `Transport` only."""
+    from services.environment import kernels  # noqa: PLC0415
+
+    return kernels
+
+
+@dataclass(frozen=True)
+class _Flow:
+    """What `Transport` derives from one face velocity, kept while the same `FaceVelocity` object comes back.
+
+    parts: u+/hx, u-/hx transposed ((nx + 1, ny)), v+/hy, v-/hy ((ny + 1, nx)), for the numpy backend;
+    kernel_parts: the same values with u's layout ((ny, nx + 1) twice, then v's), contiguous, for the kernels;
+    euler: `Transport.max_euler_step`.
+    """
+
+    vel: FaceVelocity
+    parts: tuple[np.ndarray, ...]
+    kernel_parts: tuple[np.ndarray, ...]
+    euler: float
+
+
 class Transport:
     """Advection-diffusion (1), ``dc/dt + v . grad c = k laplacian c``, with fixed c at the sources.
 
@@ -114,15 +144,21 @@ class Transport:
     ----------
     grid : the MAC grid; fields are cell-centred, shape (ny, nx).
     plume : k, the sources (points, `source_c`, `source_radius`) and the optional initial puff.
+    backend : "numba" (fused compiled kernels) or "numpy" (the reference); both give the same bits.
 
     Notes
     -----
     `step` is a pure function of its arguments, but the instance keeps work arrays: one instance per thread.
+    What is derived from a face velocity (its parts over h, the Euler limit) is kept while the same
+    `FaceVelocity` object is passed again, as a frozen flow does: its arrays must not be changed in place.
     """
 
-    def __init__(self, grid: Grid, plume: Plume) -> None:
+    def __init__(self, grid: Grid, plume: Plume, backend: str = "numba") -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.grid = grid
         self.plume = plume
+        self.backend = backend
         self.k = float(plume.k)
         self.source_mask = self._source_mask()
         nx, ny = grid.nx, grid.ny
@@ -135,6 +171,12 @@ class Transport:
         self._parts_buf = (np.zeros((nx + 1, ny)), np.zeros((nx + 1, ny)),
                            np.zeros((ny + 1, nx)), np.zeros((ny + 1, nx)))
         self._out_x, self._out_y = np.zeros((nx, ny)), np.zeros((ny, nx))
+        self._kernel_u = (np.zeros((ny, nx + 1)), np.zeros((ny, nx + 1)))
+        self._flow: _Flow | None = None
+        if backend == "numba":
+            self._kernels = _kernels()
+            self._wb = np.zeros((ny, nx))
+            self._scratch = np.zeros((7, nx + 1))   # the kernels' row buffers (see `kernels.stage`)
 
     def _source_mask(self) -> np.ndarray:
         g, p = self.grid, self.plume
@@ -163,6 +205,17 @@ class Transport:
             with np.errstate(under="ignore"):       # the far tail underflows to 0, as it should
                 c = puff.amplitude * np.exp(-r2 / (2.0 * puff.sigma**2))
         return self.impose_sources(c)
+
+    def _flow_of(self, vel: FaceVelocity) -> _Flow:
+        """The parts and Euler limit of `vel`, recomputed only when `vel` is not the object seen last."""
+        if self._flow is None or self._flow.vel is not vel:
+            self._flow = None                       # the buffers are about to change under the old entry
+            parts = self._parts(vel)
+            ux_p, ux_m = self._kernel_u
+            np.copyto(ux_p, parts[0].T)
+            np.copyto(ux_m, parts[1].T)
+            self._flow = _Flow(vel, parts, (ux_p, ux_m, parts[2], parts[3]), self._max_euler_step(parts))
+        return self._flow
 
     def _parts(self, vel: FaceVelocity) -> tuple[np.ndarray, ...]:
         """u+/hx, u-/hx (transposed, (nx + 1, ny)), v+/hy, v-/hy ((ny + 1, nx)), in the work arrays."""
@@ -195,19 +248,19 @@ class Transport:
         step keeps every cell a convex combination of old values when, for every cell,
         ``dt (2 sum_out |u_f| / h_f + 2 k (1/hx^2 + 1/hy^2)) <= 1``, the sum over the faces the flow leaves by.
         """
-        return self._max_euler_step(self._parts(vel))
+        return self._flow_of(vel).euler
 
-    def _plan(self, parts: tuple[np.ndarray, ...], dt: float) -> tuple[int, int]:
+    def _plan(self, flow: _Flow, dt: float) -> tuple[int, int]:
         if not dt > 0.0:
             return 0, 0
-        euler = dt / self._max_euler_step(parts) - 1e-9   # Euler stages the tick needs
+        euler = dt / flow.euler - 1e-9                  # Euler stages the tick needs
         n = max(1, math.ceil(euler / (MAX_STAGES - 1)))
         return n, max(2, math.ceil(euler / n) + 1)
 
     def plan(self, vel: FaceVelocity, dt: float) -> tuple[int, int]:
         """(sub-steps n, stages s) `step` takes for a tick `dt` in `vel`: the fewest evaluations n s with
         ``dt / n <= (s - 1) max_euler_step`` and s <= `MAX_STAGES`; (0, 0) for dt = 0."""
-        return self._plan(self._parts(vel), dt)
+        return self._plan(self._flow_of(vel), dt)
 
     def substeps(self, vel: FaceVelocity, dt: float) -> int:
         """Number of equal sub-steps `step` splits a tick `dt` into in the flow `vel` (see `plan`)."""
@@ -215,7 +268,13 @@ class Transport:
 
     def rate(self, c: np.ndarray, vel: FaceVelocity) -> np.ndarray:
         """Right-hand side ``-div(v c - k grad c)`` of (1) per cell, (ny, nx), as a new array."""
-        return self._rate(np.asarray(c, dtype=float), self._parts(vel), np.empty(np.shape(c)))
+        flow = self._flow_of(vel)
+        if self.backend == "numpy":
+            return self._rate(np.asarray(c, dtype=float), flow.parts, np.empty(np.shape(c)))
+        out = np.empty(np.shape(c))
+        self._kernels.stage(np.array(c, dtype=float, order="C"), out, *flow.kernel_parts, self._kx, self._ky,
+                            self.source_mask, 0.0, 0.0, 0.0, 0.0, 0, self._scratch)
+        return out
 
     def _rate(self, c: np.ndarray, parts: tuple[np.ndarray, ...], out: np.ndarray) -> np.ndarray:
         upx, umx, upy, umy = parts
@@ -243,9 +302,13 @@ class Transport:
             raise ValueError(f"field shape {c.shape} does not fit grid {g.ny}x{g.nx}")
         if dt < 0.0:
             raise ValueError(f"dt must be >= 0, got {dt}")
+        flow = self._flow_of(vel)
+        n, s = self._plan(flow, dt)
+        if self.backend == "numba":
+            out = np.array(c, dtype=float, order="C")
+            return self._step_kernel(out, flow, dt, n, s) if n else out
         out = np.array(c, dtype=float)
-        parts = self._parts(vel)
-        n, s = self._plan(parts, dt)
+        parts = flow.parts
         w, r = self._w, self._r
         for _ in range(n):
             np.copyto(w, out)
@@ -258,4 +321,21 @@ class Transport:
             w *= (s - 1) / s
             out += w
             self.impose_sources(out)
+        return out
+
+    def _step_kernel(self, out: np.ndarray, flow: _Flow, dt: float, n: int, s: int) -> np.ndarray:
+        """`step` (n >= 1) by the fused kernel, in place on `out`: stage i of each sub-step reads w_{i-1} and
+        writes w_i into the other work array; the last stage combines straight into `out`.
+
+        The factors are the numpy loop's Python floats: ``a * (1 / s)`` and ``a / s`` differ in the last bit.
+        """
+        stage, w = self._kernels.stage, (self._w, self._wb)
+        args = (*flow.kernel_parts, self._kx, self._ky, self.source_mask, float(self.plume.source_c),
+                dt / (n * (s - 1)), 1.0 / s, (s - 1) / s)
+        for _ in range(n):
+            src = out
+            for i in range(s - 1):
+                stage(src, w[i % 2], *args, 1, self._scratch)
+                src = w[i % 2]
+            stage(src, out, *args, 2, self._scratch)
         return out

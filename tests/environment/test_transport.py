@@ -1,4 +1,5 @@
-"""Advection-diffusion (1) by finite volumes: analytic puff, order, positivity, conservation, sources.
+"""Advection-diffusion (1) by finite volumes: analytic puff, order, positivity, conservation, sources, and the
+numba backend equal to the numpy reference bit for bit.
 
 Floating-point errors raise, except underflow: the far tail of a Gaussian underflowing to 0 is the right answer.
 """
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from schemas.scenario import Plume, Puff, load
+from services.environment.bench_field import from_stream_function, vortex
 from services.environment.grid import FaceVelocity, Grid
 from services.environment.transport import MAX_STAGES, Transport
 
@@ -20,19 +22,6 @@ SOURCES = ((13.0, 3.0), (7.0, 7.0))
 def _raise_on_fp_errors():
     with np.errstate(all="raise", under="ignore"):
         yield
-
-
-def vortex(grid: Grid, speed: float) -> FaceVelocity:
-    """One closed-box vortex from psi = A sin(pi x / Lx) sin(pi y / Ly) at the grid nodes, max |u| = speed.
-
-    u = d psi / dy and v = -d psi / dx as differences of psi along each face, so the discrete divergence of every
-    cell cancels to round-off; psi = 0 on the boundary makes the normal velocity of every wall exactly zero.
-    """
-    lx, ly = grid.x1 - grid.x0, grid.y1 - grid.y0
-    psi = (speed * ly / np.pi) * np.outer(np.sin(np.pi * (grid.yf - grid.y0) / ly),
-                                          np.sin(np.pi * (grid.xf - grid.x0) / lx))
-    psi[0, :] = psi[-1, :] = psi[:, 0] = psi[:, -1] = 0.0
-    return FaceVelocity(grid, np.diff(psi, axis=0) / grid.hy, -np.diff(psi, axis=1) / grid.hx)
 
 
 def puff_exact(grid: Grid, t: float, k: float = 0.1, v=(0.5, 0.2), x0=(6.0, 4.0), s0: float = 0.25):
@@ -183,3 +172,68 @@ def test_default_tick_plan():
     tr = Transport(PAPER, Plume(k=0.5))
     assert tr.plan(vortex(PAPER, 1.0), 0.01) == (1, 4)
     assert tr.plan(vortex(PAPER, 1.0), 0.0) == (0, 0)
+
+
+def assert_backends_identical(grid: Grid, plume: Plume, c: np.ndarray, vel: FaceVelocity, dt: float,
+                              ticks: int) -> np.ndarray:
+    """`ticks` steps by the numba and the numpy backend agree bit for bit, each tick and the rate; returns c."""
+    fast, ref = Transport(grid, plume), Transport(grid, plume, backend="numpy")
+    assert fast.backend == "numba"
+    assert np.array_equal(fast.rate(c, vel), ref.rate(c, vel))
+    a = b = c
+    for i in range(ticks):
+        a, b = fast.step(a, vel, dt), ref.step(b, vel, dt)
+        assert np.array_equal(a, b), (i, np.abs(a - b).max())
+    return a
+
+
+def test_backends_identical_on_the_puff_scenario():
+    sc = load("puff")
+    grid = Grid.from_domain(sc.domain)
+    tr = Transport(grid, sc.plume)
+    c = assert_backends_identical(grid, sc.plume, tr.initial(), FaceVelocity.uniform(grid, sc.flow.velocity),
+                                  sc.clock.dt, 20)
+    assert rel_l2(c, tr.initial()) > 1e-3          # the puff did move
+
+
+@pytest.mark.parametrize("grid", [Grid(0.0, 20.0, 0.0, 10.0, 60, 30), Grid(0.0, 20.0, 0.0, 10.0, 64, 25)],
+                         ids=["hx=hy", "hx!=hy"])
+def test_backends_identical_on_a_random_field_and_flow(grid, rng):
+    """A random positive field with zero patches, stirred by the flow of a random stream function (open walls:
+    inflow and outflow through every side), with sources: every branch of the limiter and the boundary faces,
+    for ticks of 2 to `MAX_STAGES` stages (the work arrays alternate differently for odd and even s)."""
+    psi = 0.5 * min(grid.hx, grid.hy) * rng.standard_normal((grid.ny + 1, grid.nx + 1))    # |v| ~ 0.7
+    vel = from_stream_function(grid, psi)
+    assert np.abs(vel.divergence()).max() < 1e-12 and np.abs(vel.u[:, 0]).min() > 0.0
+    c = rng.uniform(0.0, 1.0, (grid.ny, grid.nx)) ** 3
+    c[rng.uniform(size=c.shape) < 0.2] = 0.0
+    c[5:9, 10:20] = 0.0
+    plume = Plume(k=0.05, sources=SOURCES, source_c=3.0)
+    tr = Transport(grid, plume)
+    for s in range(2, MAX_STAGES + 1):
+        dt = 0.99 * (s - 1) * tr.max_euler_step(vel)
+        assert tr.plan(vel, dt) == (1, s)
+        out = assert_backends_identical(grid, plume, np.asfortranarray(c), vel, dt, 3)
+        assert out.min() >= 0.0
+
+
+def test_backends_identical_over_many_substeps():
+    """dt = 0.5 on a 120 x 40 grid (hx = 1/6, hy = 1/4) with a vortex and sources: many sub-steps per tick."""
+    grid = Grid(0.0, 20.0, 0.0, 10.0, 120, 40)
+    plume = Plume(k=0.5, sources=SOURCES, puff=Puff(center=(10.0, 5.0), sigma=1.0))
+    vel = vortex(grid, 1.0)
+    n, s = Transport(grid, plume).plan(vel, 0.5)
+    assert n >= 5, (n, s)
+    assert_backends_identical(grid, plume, Transport(grid, plume).initial(), vel, 0.5, 2)
+
+
+def test_face_velocity_change_is_seen():
+    """The parts kept for the last face velocity are dropped when another object comes."""
+    tr, fresh = Transport(PAPER, Plume(k=0.5, sources=SOURCES)), Transport(PAPER, Plume(k=0.5, sources=SOURCES))
+    c = tr.initial()
+    slow, fast = vortex(PAPER, 0.5), vortex(PAPER, 2.0)
+    tr.step(c, slow, 0.01)
+    assert tr.max_euler_step(slow) > tr.max_euler_step(fast)
+    assert np.array_equal(tr.step(c, fast, 0.01), fresh.step(c, fast, 0.01))
+    with pytest.raises(ValueError, match="backend"):
+        Transport(PAPER, Plume(), backend="fortran")
