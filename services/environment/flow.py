@@ -10,19 +10,19 @@ Discretised as in B. Seibold, "A compact and fast Matlab code solving the incomp
 equations on rectangular domains" (mit18086_navierstokes.m, MIT 2008) on the MAC grid of `Grid`, with
 one change: every boundary term is scaled by the spacing of its own direction (the original scales the
 north/south terms of U and the east/west terms of V with the other direction's h, wrong when hx != hy).
-The steady state is cached on disk, keyed by the grid, the flow parameters and `SOLVER_VERSION`.
+
+The steady state (`steady_state`) solves the discrete steady equations directly (`steady.solve`: Newton on
+the same grid, walls and fluxes, centred) and is cached on disk (`flow_cache`). `solve_steady` marches the
+projection method to its steady state instead; it is kept as the reference. The two differ by O(dt): the
+projection method's steady state satisfies N + nu (A U - b) + G p + nu dt A G p = 0 (p its projection
+potential / dt; the extra term is largest at the corners), and its upwinding adds an artificial viscosity
+of about 0.6 dt |u|^2. On the paper's grid they differ by 0.035 at most (at a corner), 1.3 % in L2.
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
-import tempfile
-import warnings
-import zipfile
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -30,16 +30,16 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
 from schemas.scenario import Flow, Scenario, ScenarioError
+from services.environment import flow_cache, steady
 from services.environment.grid import FaceVelocity, Grid
 
-SOLVER_VERSION = "seibold-mac-1"  # bump whenever a change alters the computed field: it invalidates caches
 CFL = 0.5  # dt <= CFL * min(hx, hy) / |u|max: keeps Seibold's upwind weight gamma = 1.2 CFL below 1
 VISCOUS = 1.0  # dt <= VISCOUS * (1/re) / |u|max^2: see `time_step`
 DIVERGENCE_TOL = 1e-8  # max |div u| after a projection; the Poisson solve is direct, so this is round-off
 
 
 class SteadyStateError(ScenarioError):
-    """The flow did not reach a steady state within `Flow.max_time`."""
+    """No steady state found: not by `Flow.max_time` (marching), or Newton's method did not converge."""
 
 
 @runtime_checkable
@@ -182,7 +182,10 @@ def _frozen(grid: Grid, u: np.ndarray, v: np.ndarray) -> FaceVelocity:
 
 
 def solve_steady(grid: Grid, conf: Flow, cfl: float = CFL) -> FaceVelocity:
-    """March from rest until max |change| / dt < conf.steady_tol; no cache. Raises SteadyStateError."""
+    """March from rest until max |change| / dt < conf.steady_tol; no cache. Raises SteadyStateError.
+
+    The reference for `solve_direct`: minutes instead of seconds on the paper's grid.
+    """
     walls = Walls.from_conf(conf)
     if walls.speed == 0.0:
         return _frozen(grid, np.zeros((grid.ny, grid.nx + 1)), np.zeros((grid.ny + 1, grid.nx)))
@@ -204,51 +207,28 @@ def solve_steady(grid: Grid, conf: Flow, cfl: float = CFL) -> FaceVelocity:
         "raise flow.max_time or flow.steady_tol, or lower flow.re")
 
 
-def cache_dir() -> Path:
-    """$PLUME_CACHE_DIR if set, else ~/.cache/plume-cosim."""
-    env = os.environ.get("PLUME_CACHE_DIR")
-    return Path(env) if env else Path.home() / ".cache" / "plume-cosim"
+def solve_direct(grid: Grid, conf: Flow) -> FaceVelocity:
+    """The steady field of the discrete steady equations (`steady.solve`, centred fluxes); no cache.
 
-
-def cache_key(grid: Grid, conf: Flow) -> str:
-    """Hash of everything the steady field depends on, floats written exactly (float.hex)."""
-    floats = (CFL, VISCOUS, grid.x0, grid.x1, grid.y0, grid.y1,
-              conf.re, conf.u_north, conf.u_south, conf.v_east, conf.v_west, conf.steady_tol)
-    text = "|".join([SOLVER_VERSION, str(grid.nx), str(grid.ny), *(float(x).hex() for x in floats)])
-    return hashlib.sha256(text.encode()).hexdigest()[:32]
+    Raises SteadyStateError if Newton's method does not converge.
+    """
+    try:
+        s = steady.solve(grid, conf.re, Walls.from_conf(conf))
+    except steady.ConvergenceError as e:
+        raise SteadyStateError(f"navier-stokes flow (re = {conf.re}, {grid.nx}x{grid.ny} cells): {e}; "
+                               "lower flow.re or refine the grid") from None
+    return _frozen(grid, s.u, s.v)
 
 
 def steady_state(grid: Grid, conf: Flow) -> FaceVelocity:
     """The steady Navier-Stokes field of `conf` on `grid`, from the on-disk cache or solved and stored."""
-    key = cache_key(grid, conf)
-    path = cache_dir() / f"ns-steady-{key}.npz"
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if str(z["key"]) == key:
-                return _frozen(grid, z["u"], z["v"])
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
-        pass  # missing or unreadable: solve again and overwrite
-    fv = solve_steady(grid, conf)
-    try:
-        _write_atomic(path, key, fv)
-    except OSError as e:
-        warnings.warn(f"steady flow not cached at {path}: {e.strerror or e}", stacklevel=2)
+    key = flow_cache.cache_key(grid, conf)
+    hit = flow_cache.load(key)
+    if hit is not None:
+        return _frozen(grid, *hit)
+    fv = solve_direct(grid, conf)
+    flow_cache.store(key, fv.u, fv.v)
     return fv
-
-
-def _write_atomic(path: Path, key: str, fv: FaceVelocity) -> None:
-    """Write to a temporary file in the same directory, then rename: readers see all of it or none."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, u=fv.u, v=fv.v, key=np.array(key))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 class FrozenFlow:
