@@ -154,6 +154,29 @@ def final_front(rec: Recording, last: Truth) -> dict | None:
             "boundary_gap": float(np.hypot(*(x[0] - x[-1])))}
 
 
+HEADLINE_FROM_S = 2.0  # the headline tracking RMS is taken from 2 s after deployment: [4, 12] s in the paper runs
+
+
+def headline(a: Analysis) -> dict[str, float | None]:
+    """The figures a table of runs shows, each relative to its own scale:
+
+    - tracking_rms_pct: RMS over t >= t_deploy + 2 s of the paper's group tracking error, % of c0;
+    - formation_pct: the formation error at the last step, % of the mean neighbour spacing (None below 3 robots);
+    - boundary_gap_m: the distance between the two boundary robots at the last step (None for one robot);
+    - coverage_pct: the share of the final c = c0 front the chain spans (None without a field snapshot).
+    """
+    c0 = float(a.c0[-1])
+    window = a.t >= float(a.t[0]) + HEADLINE_FROM_S
+    track = 100 * float(np.sqrt(np.mean(a.tracking[window] ** 2))) / c0 if window.any() else None
+    form = None
+    if a.formation is not None and a.spacing is not None and a.spacing[-1] > 0:
+        form = 100 * float(a.formation[-1] / a.spacing[-1])
+    front = a.front or {}
+    return {"tracking_rms_pct": track, "formation_pct": form,
+            "boundary_gap_m": front.get("boundary_gap"),
+            "coverage_pct": None if "coverage" not in front else 100 * front["coverage"]}
+
+
 def truncation_line(a: Analysis) -> str | None:
     """The one-line warning for a recording cut short, or None."""
     rec = a.rec

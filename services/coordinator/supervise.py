@@ -25,6 +25,9 @@ from schemas.keys import Keys
 from schemas.scenario import Scenario
 
 CHILD_EXIT_WAIT_S = 20.0
+# Every participant computes on one thread: with a process per robot the cores are already shared, and BLAS threads
+# (the flow solve, numpy) only contend for them (the steady solve took 1.5x the CPU with OpenBLAS's threads).
+ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
 JOIN_WINDOW = 16  # processes started and not yet joined, at most (start_children)
 LIST_AGENTS_UP_TO = 6  # robots to run elsewhere: one line each up to this many, else a shell loop
 
@@ -80,7 +83,7 @@ def start_children(sc: Scenario, endpoint: str, prefix: str, out: Path, log, ext
     def bus(name: str) -> list[str]:  # each process its own credentials (services.acl), or --insecure
         return ["--connect", endpoint, "--prefix", prefix, *acl.child_args(acl.credentials_dir(out), name)]
 
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "PLUME_PARENT_PID": str(os.getpid())}
+    env = {**os.environ, **ONE_THREAD, "PYTHONUNBUFFERED": "1", "PLUME_PARENT_PID": str(os.getpid())}
     sc_file = out.with_suffix(".scenario.json")
     sc_file.write_bytes(msgspec.json.encode(sc))
     live = [] if foxglove_port is None else ["--foxglove-port", str(foxglove_port)]
