@@ -11,17 +11,17 @@ from __future__ import annotations
 
 import importlib.util
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, NamedTuple
 
 import msgspec
 import numpy as np
+from mcap import writer as mcap_writer
 from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
-from mcap import writer as mcap_writer
 from mcap.writer import CompressionType, Writer
 
 from schemas import messages as m
@@ -30,7 +30,7 @@ from schemas.wire import schema_bytes, title
 
 MAGIC = b"\x89MCAP0\r\n"
 JSON, JSONSCHEMA = "json", "jsonschema"
-DEFAULT_CHUNK_SIZE = 256 * 1024
+DEFAULT_CHUNK_SIZE = 1024 * 1024
 ZSTD_LEVEL = 6  # a tenth smaller than zstandard's default 3 on this traffic, at about 2 us more per message
 
 
@@ -454,5 +454,14 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
         return _read_partial(f, p, size)
 
 
-__all__ = ["BusSchemas", "View", "LinearPass", "Recording", "RecordingError", "RecordingWriter", "check_magic",
-           "read_recording", "time_ns"]
+__all__ = [
+    "BusSchemas",
+    "LinearPass",
+    "Recording",
+    "RecordingError",
+    "RecordingWriter",
+    "View",
+    "check_magic",
+    "read_recording",
+    "time_ns",
+]

@@ -20,7 +20,7 @@ from services.errors import EXIT_DIFFER
 PROG = "plume-analyze"
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser():
     from services.cli import Parser  # noqa: PLC0415
 
     ap = Parser(prog=PROG, description="Tracking and formation errors (paper Section V.C) of a plume-cosim MCAP "

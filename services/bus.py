@@ -15,6 +15,7 @@ session-local put on its wake key, which never leaves the process.
 from __future__ import annotations
 
 import collections
+import contextlib
 import json
 import math
 import socket
@@ -212,10 +213,8 @@ class Node:
     def _wake(self) -> None:
         pub = self._wake_pub
         if pub is not None:
-            try:
+            with contextlib.suppress(zenoh.ZError):  # the session is closing: nobody is left to wake
                 pub.put(b"")
-            except zenoh.ZError:  # the session is closing: nobody is left to wake
-                pass
 
     def pending_event(self) -> str | None:
         """The key of the next posted event, without taking it (None if there is none)."""

@@ -1,7 +1,9 @@
 """Observer, tracking control and formation laws of Sections III-IV, as pure functions.
 
-Every vector is a world-frame array of shape (2,); every function is `f(inputs, params) -> outputs`
-and knows nothing of messages, processes or the bus (`services.agent.model` wires them together).
+Every vector is a world-frame pair `Vec` = (x, y) of floats (a numpy array of shape (2,) works too); every
+function is `f(inputs, params) -> outputs` and knows nothing of messages, processes or the bus (the paper's
+controller, `services.agent.paper`, wires them together). Plain floats, not numpy: on 2-vectors numpy's
+per-call overhead was most of a robot's step (a follower's step took 173 us with numpy arrays, 14 us with floats).
 
 Names follow the paper: `x_r` robot position, `x_hat` observer estimate of the reference point, `c0` front
 threshold, `grad_c`, `laplacian_c`, `v` (flow) measured at the robot (Assumption 1), `k` diffusion
@@ -17,13 +19,14 @@ one is kept by name (`advection="printed"`) so that a test can show the differen
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Literal
 
-import numpy as np
+Vec = tuple[float, float]
+V = Sequence[float]  # what the functions accept: a Vec, a list, a numpy array of shape (2,)
 
-A = np.array([[0.0, -1.0], [1.0, 0.0]])
-"""Rotation by +90 degrees: A grad_c is tangent to the level curve of c (8)."""
-A.setflags(write=False)
+A = ((0.0, -1.0), (1.0, 0.0))
+"""Rotation by +90 degrees: A grad_c (`rot90`) is tangent to the level curve of c (8)."""
 
 TINY_U = 1e-9
 """Below this speed (m/s) the heading law holds the heading: atan2 of a null vector means nothing."""
@@ -33,13 +36,27 @@ Boundary = Literal["attract", "printed"]
 Follower = Literal["distance", "projection", "printed"]
 
 
-def tangent(grad_c: np.ndarray) -> np.ndarray:
+def dot(a: V, b: V) -> float:
+    return a[0] * b[0] + a[1] * b[1]
+
+
+def rot90(a: V) -> Vec:
+    """A a: the vector turned by +90 degrees."""
+    return (-a[1], a[0])
+
+
+def norm(a: V) -> float:
+    return math.hypot(a[0], a[1])
+
+
+def tangent(grad_c: V) -> Vec:
     """Unit tangent t = A grad_c / |A grad_c| of the level curve through x_r (|A grad_c| = |grad_c|)."""
-    return (A @ grad_c) / math.hypot(grad_c[0], grad_c[1])
+    n = math.hypot(grad_c[0], grad_c[1])
+    return (-grad_c[1] / n, grad_c[0] / n)
 
 
-def front_velocity(grad_c: np.ndarray, laplacian_c: float, v: np.ndarray, v_d: float, k: float,
-                   advection: Advection = "derived") -> np.ndarray:
+def front_velocity(grad_c: V, laplacian_c: float, v: V, v_d: float, k: float,
+                   advection: Advection = "derived") -> Vec:
     """Velocity of the reference point on the front, state equation (9) evaluated at x_r as in (15).
 
     ``x_dot = (v^T grad_c - k laplacian_c) grad_c / |grad_c|^2 + v_d A grad_c / |grad_c|``
@@ -50,34 +67,35 @@ def front_velocity(grad_c: np.ndarray, laplacian_c: float, v: np.ndarray, v_d: f
 
     Returns
     -------
-    x_dot : ndarray, shape (2,)
+    x_dot : Vec
     """
-    g2 = float(grad_c @ grad_c)
-    v_n = float(v @ grad_c)
+    g2 = dot(grad_c, grad_c)
+    v_n = dot(v, grad_c)
     if advection == "printed":
         v_n = -v_n
-    return ((v_n - k * laplacian_c) / g2) * grad_c + (v_d / math.sqrt(g2)) * (A @ grad_c)
+    a, b = (v_n - k * laplacian_c) / g2, v_d / math.sqrt(g2)
+    return (a * grad_c[0] - b * grad_c[1], a * grad_c[1] + b * grad_c[0])
 
 
-def innovation(x_r: np.ndarray, c_r: float, grad_c: np.ndarray, x_hat: np.ndarray, c0: float) -> float:
+def innovation(x_r: V, c_r: float, grad_c: V, x_hat: V, c0: float) -> float:
     """Output error of the observer: measurement (11) at x_hat minus its true value c0.
 
     ``y(x_hat) - c0 = grad_c^T (x_hat - x_r) + c_r - c0``
     """
-    return float(grad_c @ (x_hat - x_r)) + c_r - c0
+    return grad_c[0] * (x_hat[0] - x_r[0]) + grad_c[1] * (x_hat[1] - x_r[1]) + c_r - c0
 
 
-def k3_limit(grad_c: np.ndarray, dt: float) -> float:
+def k3_limit(grad_c: V, dt: float) -> float:
     """Largest observer gain the explicit Euler step of (15) can take without overshooting.
 
     In the linear region (10) one step changes the innovation by the factor ``1 - dt k3 |grad_c|^2``;
     ``k3 = 1 / (dt |grad_c|^2)`` zeroes it in one step (deadbeat), a larger k3 overshoots and beyond twice
     that diverges.
     """
-    return 1.0 / (dt * float(grad_c @ grad_c))
+    return 1.0 / (dt * dot(grad_c, grad_c))
 
 
-def k3_adaptive(innov: float, grad_c: np.ndarray, k2: float, dt: float, cap: bool = True) -> float:
+def k3_adaptive(innov: float, grad_c: V, k2: float, dt: float, cap: bool = True) -> float:
     """Adaptive observer gain of Remark 3, guarded: ``k3 = min(k2 / |innov grad_c|, 1 / (dt |grad_c|^2))``.
 
     Unguarded (`cap=False`, as printed), the correction term ``-k3 grad_c innov`` of (15) has constant length
@@ -92,43 +110,42 @@ def k3_adaptive(innov: float, grad_c: np.ndarray, k2: float, dt: float, cap: boo
     return limit if k2 >= limit * denom else k2 / denom
 
 
-def observer(x_r: np.ndarray, c_r: float, grad_c: np.ndarray, laplacian_c: float, v: np.ndarray,
-             x_hat: np.ndarray, v_d: float, k: float, c0: float, k3: float,
-             advection: Advection = "derived") -> np.ndarray:
+def observer(x_r: V, c_r: float, grad_c: V, laplacian_c: float, v: V, x_hat: V, v_d: float, k: float, c0: float,
+             k3: float, advection: Advection = "derived") -> Vec:
     """Observer (15) (and (17b), (19b) with v_d = k4_i): the rate of the estimate x_hat.
 
     ``x_hat_dot = front_velocity(grad_c, laplacian_c, v, v_d, k) - k3 grad_c (grad_c^T (x_hat - x_r) + c_r - c0)``
 
     Returns
     -------
-    x_hat_dot : ndarray, shape (2,)
+    x_hat_dot : Vec
     """
     innov = innovation(x_r, c_r, grad_c, x_hat, c0)
-    return front_velocity(grad_c, laplacian_c, v, v_d, k, advection) - (k3 * innov) * grad_c
+    f = front_velocity(grad_c, laplacian_c, v, v_d, k, advection)
+    s = k3 * innov
+    return (f[0] - s * grad_c[0], f[1] - s * grad_c[1])
 
 
-def control(x_r: np.ndarray, x_hat: np.ndarray, x_hat_dot: np.ndarray, k6: float) -> np.ndarray:
+def control(x_r: V, x_hat: V, x_hat_dot: V, k6: float) -> Vec:
     """Tracking control (16) (and (17a), (19a)): ``u = x_hat_dot - k6 (x_r - x_hat)`` (Remark 4)."""
-    return x_hat_dot - k6 * (x_r - x_hat)
+    return (x_hat_dot[0] - k6 * (x_r[0] - x_hat[0]), x_hat_dot[1] - k6 * (x_r[1] - x_hat[1]))
 
 
-def track(x_r: np.ndarray, c_r: float, grad_c: np.ndarray, laplacian_c: float, v: np.ndarray,
-          x_hat: np.ndarray, v_d: float, k: float, c0: float, k3: float, k6: float,
-          advection: Advection = "derived") -> tuple[np.ndarray, np.ndarray]:
+def track(x_r: V, c_r: float, grad_c: V, laplacian_c: float, v: V, x_hat: V, v_d: float, k: float, c0: float,
+          k3: float, k6: float, advection: Advection = "derived") -> tuple[Vec, Vec]:
     """Observer (15) and control (16) of one robot.
 
     Returns
     -------
-    x_hat_dot : ndarray, shape (2,)
-    u : ndarray, shape (2,)
+    x_hat_dot : Vec
+    u : Vec
         World-frame velocity command of the single integrator (4).
     """
     x_hat_dot = observer(x_r, c_r, grad_c, laplacian_c, v, x_hat, v_d, k, c0, k3, advection)
     return x_hat_dot, control(x_r, x_hat, x_hat_dot, k6)
 
 
-def k4_boundary(x_hat_i: np.ndarray, x_hat_other: np.ndarray, grad_c: np.ndarray, k7: float,
-                boundary: Boundary = "attract") -> float:
+def k4_boundary(x_hat_i: V, x_hat_other: V, grad_c: V, k7: float, boundary: Boundary = "attract") -> float:
     """Tangential speed of a boundary robot after the switch, (18).
 
     ``printed``: ``k4_i = k7 |d| sign(d^T A grad_c)``, d = x_hat_i - x_hat_other, as printed: moving along
@@ -137,14 +154,14 @@ def k4_boundary(x_hat_i: np.ndarray, x_hat_other: np.ndarray, grad_c: np.ndarray
     stays together, as the text around (18) describes ("stop patrolling and stay together").
     The paper evaluates grad_c at x_hat_i, which the robot cannot measure; as in (15) it is taken at x_r.
     """
-    d = x_hat_i - x_hat_other
-    k4 = k7 * math.hypot(d[0], d[1]) * float(np.sign(d @ (A @ grad_c)))
+    d = (x_hat_i[0] - x_hat_other[0], x_hat_i[1] - x_hat_other[1])
+    along = dot(d, rot90(grad_c))
+    k4 = k7 * math.hypot(d[0], d[1]) * (1.0 if along > 0.0 else -1.0 if along < 0.0 else 0.0)
     return k4 if boundary == "printed" else -k4
 
 
-def k4_follower(x_hat_prev: np.ndarray, a_grad_c_prev: np.ndarray, x_hat_i: np.ndarray,
-                grad_c: np.ndarray, x_hat_next: np.ndarray, a_grad_c_next: np.ndarray, k5: float,
-                follower: Follower = "distance") -> float:
+def k4_follower(x_hat_prev: V, a_grad_c_prev: V | None, x_hat_i: V, grad_c: V, x_hat_next: V,
+                a_grad_c_next: V | None, k5: float, follower: Follower = "distance") -> float:
     """Tangential speed of follower i from its chain neighbours i-1 and i+1, (19c).
 
     ``printed``:  ``k5 (x_hat_{i-1}^T A grad_c_{i-1} + x_hat_{i+1}^T A grad_c_{i+1} - 2 x_hat_i^T A grad_c_i)
@@ -160,27 +177,30 @@ def k4_follower(x_hat_prev: np.ndarray, a_grad_c_prev: np.ndarray, x_hat_i: np.n
     where the paper's formation error is zero.
     """
     if follower == "printed":
-        a_i = A @ grad_c
-        s = x_hat_prev @ a_grad_c_prev + x_hat_next @ a_grad_c_next - 2.0 * (x_hat_i @ a_i)
-        return k5 * float(s) / math.hypot(a_i[0], a_i[1])
+        if a_grad_c_prev is None or a_grad_c_next is None:
+            raise ValueError("(19c) as printed needs both neighbours' A grad c")
+        a_i = rot90(grad_c)
+        s = dot(x_hat_prev, a_grad_c_prev) + dot(x_hat_next, a_grad_c_next) - 2.0 * dot(x_hat_i, a_i)
+        return k5 * s / math.hypot(a_i[0], a_i[1])
     t = tangent(grad_c)
-    d_prev, d_next = x_hat_prev - x_hat_i, x_hat_next - x_hat_i
+    d_prev = (x_hat_prev[0] - x_hat_i[0], x_hat_prev[1] - x_hat_i[1])
+    d_next = (x_hat_next[0] - x_hat_i[0], x_hat_next[1] - x_hat_i[1])
     if follower == "projection":
-        return k5 * float((d_prev + d_next) @ t)
-    return k5 * (math.copysign(math.hypot(*d_prev), float(d_prev @ t))
-                 + math.copysign(math.hypot(*d_next), float(d_next @ t)))
+        return k5 * dot((d_prev[0] + d_next[0], d_prev[1] + d_next[1]), t)
+    return k5 * (math.copysign(math.hypot(*d_prev), dot(d_prev, t))
+                 + math.copysign(math.hypot(*d_next), dot(d_next, t)))
 
 
-def rotation(theta: float) -> np.ndarray:
-    """R(theta) of the kinematics (2), shape (2, 2): body frame to world frame."""
+def rotate(tau: V, theta: float) -> Vec:
+    """R(theta) tau of the kinematics (2): a body-frame vector in the world frame."""
     c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, -s], [s, c]])
+    return (c * tau[0] - s * tau[1], s * tau[0] + c * tau[1])
 
 
-def body_velocity(u: np.ndarray, theta: float) -> np.ndarray:
+def body_velocity(u: V, theta: float) -> Vec:
     """Surge and sway (3): ``tau = R(theta)^T u``, so that (2) gives x_r_dot = u whatever theta (4)."""
     c, s = math.cos(theta), math.sin(theta)
-    return np.array([c * u[0] + s * u[1], -s * u[0] + c * u[1]])
+    return (c * u[0] + s * u[1], -s * u[0] + c * u[1])
 
 
 def wrap(angle: float) -> float:
@@ -188,7 +208,7 @@ def wrap(angle: float) -> float:
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def heading_rate(u: np.ndarray, theta: float, k_theta: float) -> float:
+def heading_rate(u: V, theta: float, k_theta: float) -> float:
     """Heading law (ours; the paper leaves theta free): ``r = k_theta wrap(atan2(u_2, u_1) - theta)``.
 
     Turns the surge axis towards the commanded velocity; r = 0 when |u| <= TINY_U. Tracking does not depend
@@ -199,16 +219,16 @@ def heading_rate(u: np.ndarray, theta: float, k_theta: float) -> float:
     return k_theta * wrap(math.atan2(u[1], u[0]) - theta)
 
 
-def saturate(u: np.ndarray, v_max: float | None) -> tuple[np.ndarray, bool]:
+def saturate(u: V, v_max: float | None) -> tuple[Vec, bool]:
     """Scale u down to length v_max when it is longer; the flag says whether it was."""
     speed = math.hypot(u[0], u[1])
     if v_max is None or speed <= v_max:
-        return u, False
-    return u * (v_max / speed), True
+        return (u[0], u[1]), False
+    f = v_max / speed
+    return (u[0] * f, u[1] * f), True
 
 
-def mode(x_r: np.ndarray, theta: float, c_r: float, grad_c: np.ndarray, laplacian_c: float,
-         v: np.ndarray, grad_min: float) -> str:
+def mode(x_r: V, theta: float, c_r: float, grad_c: V, laplacian_c: float, v: V, grad_min: float) -> str:
     """Which law applies: ``"track"`` (15)-(19), ``"climb"`` (off the plume) or ``"hold"``.
 
     - ``"hold"``: a reading is not finite, or grad_c is exactly zero (no direction to go): u = 0;
@@ -225,7 +245,8 @@ def mode(x_r: np.ndarray, theta: float, c_r: float, grad_c: np.ndarray, laplacia
     return "climb" if g < grad_min else "track"
 
 
-def climb(grad_c: np.ndarray, climb_speed: float, v_max: float | None) -> np.ndarray:
+def climb(grad_c: V, climb_speed: float, v_max: float | None) -> Vec:
     """Off-plume motion: up the gradient at climb_speed (capped by v_max). Requires grad_c != 0."""
     speed = climb_speed if v_max is None else min(climb_speed, v_max)
-    return speed * (grad_c / math.hypot(grad_c[0], grad_c[1]))  # this order: no overflow for subnormal grad_c
+    n = math.hypot(grad_c[0], grad_c[1])
+    return (speed * (grad_c[0] / n), speed * (grad_c[1] / n))  # this order: no overflow for subnormal grad_c

@@ -18,7 +18,7 @@ from schemas import messages as m
 from schemas.keys import Keys
 from schemas.scenario import Domain, Scenario
 from services.agent.controller import Spec, load
-from services.agent.robot import ControllerFault, Robot
+from services.agent.robot import ControllerFailed, Robot
 from services.bus import BusParams, Node
 from services.errors import EXIT_FAILED
 from services.node import WAIT_LOG_S, Reporter, handle_signals, join, serve_forever, watch_coordinator
@@ -130,7 +130,7 @@ class RobotNode:
                             f"message from robot {s.sender}, which is not a neighbour at step {s.step}")
         try:
             cmd, outs = self.robot.step(sensors, inbox)
-        except ControllerFault as e:
+        except ControllerFailed as e:
             self.fault = str(e)
             self.rep.diag(sensors.step, sensors.t, "error", "controller failed", self.fault)
             return False

@@ -23,7 +23,6 @@ import math
 from collections.abc import Mapping
 
 import msgspec
-import numpy as np
 
 from schemas.messages import Sensors, Vec2
 from schemas.scenario import Control
@@ -32,10 +31,11 @@ from services.agent.controller import Move, Output, Params, Place
 
 
 class PaperPayload(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """What a robot of the paper's method sends its neighbours: its estimate, and A grad c for (19c) as printed."""
+    """What a robot of the paper's method sends its neighbours: its estimate x_hat after this step, and A grad c
+    at its position, which only (19c) as printed needs: sent when the robot's own (19c) is the printed one."""
 
     x_hat: Vec2
-    a_grad_c: Vec2
+    a_grad_c: Vec2 | msgspec.UnsetType = msgspec.UNSET
 
 
 class PaperTelemetry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -46,15 +46,14 @@ class PaperTelemetry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     k4: float              # tangential speed used this step ((17), (18) or (19c))
     switched: bool         # a boundary robot running (18)
     saturated: bool        # |u| exceeded v_max and was scaled down
-    u: Vec2                # world-frame velocity the law asked for, before saturation
 
 
-def _vec(a: np.ndarray) -> Vec2:
-    return Vec2(float(a[0]), float(a[1]))
-
-
-def _finite(a: np.ndarray) -> bool:
+def _finite(a: laws.V) -> bool:
     return math.isfinite(a[0]) and math.isfinite(a[1])
+
+
+def _xy(v: Vec2 | msgspec.UnsetType) -> laws.Vec | None:
+    return None if v is msgspec.UNSET else (v.x, v.y)
 
 
 class Paper:
@@ -68,7 +67,7 @@ class Paper:
             raise ValueError(f"dt must be positive, got {dt}")
         self.robot_id, self.dt, self.k = robot_id, float(dt), float(params.k)
         self.control = self._control(params.control)
-        self._x_hat: np.ndarray | None = None
+        self._x_hat: laws.Vec | None = None
         self._switched = False
         self._switch_role = ""  # the role the latch belongs to
 
@@ -77,45 +76,57 @@ class Paper:
         return c
 
     def step(self, s: Sensors, inbox: Mapping[int, object], place: Place) -> Output:
-        c = self.control
+        c, dt = self.control, self.dt
         role = place.role
         if role != self._switch_role:  # a new boundary robot starts its switch over
             self._switched, self._switch_role = False, role
-        x_r, g = np.array((s.x.x, s.x.y), dtype=float), np.array((s.grad_c.x, s.grad_c.y), dtype=float)
-        x_hat = x_r.copy() if self._x_hat is None else self._x_hat
-        v = np.array((s.v.x, s.v.y), dtype=float)
+        x_r, g, v = (s.x.x, s.x.y), (s.grad_c.x, s.grad_c.y), (s.v.x, s.v.y)
+        x_hat = x_r if self._x_hat is None else self._x_hat
         mode = laws.mode(x_r, s.theta, s.c, g, s.laplacian_c, v, c.grad_min)
         k4, switched = 0.0, self._switched
         if mode == "track":
             k4, switched = self._k4(place, s.t, x_hat, g, inbox)
             innov = laws.innovation(x_r, s.c, g, x_hat, c.c0)
             if c.adaptive_k3:
-                k3 = laws.k3_adaptive(innov, g, c.k2, self.dt, cap=c.k3_cap)
+                k3 = laws.k3_adaptive(innov, g, c.k2, dt, cap=c.k3_cap)
             else:
-                k3 = min(c.k3, laws.k3_limit(g, self.dt)) if c.k3_cap else c.k3
+                k3 = min(c.k3, laws.k3_limit(g, dt)) if c.k3_cap else c.k3
             x_hat_dot, u = laws.track(x_r, s.c, g, s.laplacian_c, v, x_hat, k4, self.k, c.c0, k3, c.k6,
                                       c.advection)
-            x_hat_next = x_hat + self.dt * x_hat_dot
+            x_hat_next = (x_hat[0] + dt * x_hat_dot[0], x_hat[1] + dt * x_hat_dot[1])
             if not (_finite(u) and _finite(x_hat_next)):  # overflow on absurd readings: never emit NaN
                 mode, k4, switched = "hold", 0.0, self._switched
         if mode == "climb":
             u = laws.climb(g, c.climb_speed, c.v_max)
-            x_hat_next = x_r + self.dt * u  # where the robot will be: tracking restarts from there
+            x_hat_next = (x_r[0] + dt * u[0], x_r[1] + dt * u[1])  # where the robot will be: tracking restarts there
         elif mode == "hold":
-            u = np.zeros(2)
-            x_hat_next = x_r if _finite(x_r) else x_hat if _finite(x_hat) else np.zeros(2)
+            u = (0.0, 0.0)
+            x_hat_next = x_r if _finite(x_r) else x_hat if _finite(x_hat) else (0.0, 0.0)
         u_sat, saturated = laws.saturate(u, c.v_max)
         if mode == "hold":
-            tau, r = np.zeros(2), 0.0
+            tau, r = (0.0, 0.0), 0.0
         else:
             tau, r = laws.body_velocity(u_sat, s.theta), laws.heading_rate(u_sat, s.theta, c.k_theta)
         self._x_hat, self._switched = x_hat_next, switched
-        a_grad_c = laws.A @ g if _finite(g) else np.zeros(2)
-        est = _vec(x_hat_next)
-        return Output(Move(_vec(tau), float(r)), PaperPayload(est, _vec(a_grad_c)),
-                      PaperTelemetry(mode, est, float(k4), switched, saturated, _vec(u)))
+        est = Vec2(float(x_hat_next[0]), float(x_hat_next[1]))
+        tangent: Vec2 | msgspec.UnsetType = msgspec.UNSET
+        if self.sends_tangent:
+            a = laws.rot90(g) if _finite(g) else (0.0, 0.0)
+            tangent = Vec2(float(a[0]), float(a[1]))
+        return Output(Move(Vec2(float(tau[0]), float(tau[1])), float(r)), PaperPayload(est, tangent),
+                      PaperTelemetry(mode, est, float(k4), switched, saturated))
 
-    def _k4(self, place: Place, t: float, x_hat: np.ndarray, g: np.ndarray,
+    @property
+    def sends_tangent(self) -> bool:
+        """A grad c goes into the payload only for (19c) as printed, the one law that reads the neighbours'."""
+        return self.control.follower == "printed"
+
+    def _payload(self, inbox: Mapping[int, object], sender: int | None) -> PaperPayload | None:
+        """The sender's payload if it speaks this controller's kind (a neighbour running another counts as silent)."""
+        p = inbox.get(sender) if sender is not None else None
+        return p if isinstance(p, self.Payload) else None
+
+    def _k4(self, place: Place, t: float, x_hat: laws.Vec, g: laws.Vec,
             inbox: Mapping[int, object]) -> tuple[float, bool]:
         """Tangential speed of this step and the boundary switch: v_d (16), k4_i of (17)/(18) or (19c)."""
         c = self.control
@@ -123,28 +134,22 @@ class Paper:
             return c.k4, False
         if place.role in ("first", "last"):
             first = place.role == "first"
-            partner = _payload(inbox, place.partner)
+            partner = self._payload(inbox, place.partner)
             switched = self._switched
             if not switched and partner is not None and t >= c.t_switch:
-                d = x_hat - np.array((partner.x_hat.x, partner.x_hat.y))
-                switched = math.hypot(d[0], d[1]) <= c.l_dis
+                switched = math.hypot(x_hat[0] - partner.x_hat.x, x_hat[1] - partner.x_hat.y) <= c.l_dis
             if not switched:
                 return (c.k4 if first else -c.k4), False
             if partner is None:  # chain just healed, partner not heard yet: stay
                 return 0.0, True
-            return laws.k4_boundary(x_hat, np.array((partner.x_hat.x, partner.x_hat.y)), g, c.k7, c.boundary), True
-        prev, nxt = _payload(inbox, place.prev), _payload(inbox, place.next)
+            return laws.k4_boundary(x_hat, (partner.x_hat.x, partner.x_hat.y), g, c.k7, c.boundary), True
+        prev, nxt = self._payload(inbox, place.prev), self._payload(inbox, place.next)
         if prev is None or nxt is None:
             return 0.0, False
-        return laws.k4_follower(np.array((prev.x_hat.x, prev.x_hat.y)), np.array((prev.a_grad_c.x, prev.a_grad_c.y)),
-                                x_hat, g, np.array((nxt.x_hat.x, nxt.x_hat.y)),
-                                np.array((nxt.a_grad_c.x, nxt.a_grad_c.y)), c.k5, c.follower), False
-
-
-def _payload(inbox: Mapping[int, object], sender: int | None) -> PaperPayload | None:
-    """The sender's payload if it is one of ours (a neighbour running another controller counts as silent)."""
-    p = inbox.get(sender) if sender is not None else None
-    return p if isinstance(p, PaperPayload) else None
+        if c.follower == "printed" and (prev.a_grad_c is msgspec.UNSET or nxt.a_grad_c is msgspec.UNSET):
+            return 0.0, False  # a neighbour that does not send A grad c: (19c) as printed cannot be evaluated
+        return laws.k4_follower((prev.x_hat.x, prev.x_hat.y), _xy(prev.a_grad_c), x_hat, g,
+                                (nxt.x_hat.x, nxt.x_hat.y), _xy(nxt.a_grad_c), c.k5, c.follower), False
 
 
 class PaperPrinted(Paper):

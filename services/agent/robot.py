@@ -21,7 +21,7 @@ from schemas import messages as m
 from services.agent.controller import Controller, Foreign, Move, Output, Place, Spec
 
 
-class ControllerFault(RuntimeError):
+class ControllerFailed(RuntimeError):  # noqa: N818 (it names the event, the controller failed)
     """The controller failed at a step (raised, returned NaN or the wrong type); one line naming robot and step."""
 
 
@@ -131,7 +131,7 @@ class Robot:
 
         Messages from senders not in `expects(s.step)` are ignored. Raises ValueError when an expected
         sender is missing, a message is of another step or not addressed to this robot, or steps are
-        skipped or repeated; ControllerFault when the controller fails.
+        skipped or repeated; ControllerFailed when the controller fails.
         """
         got = self._check(s, inbox)
         ids = self.chain_at(s.step)
@@ -155,12 +155,12 @@ class Robot:
         except msgspec.ValidationError:
             return Foreign(msg.kind, msg.payload)
 
-    def _fault(self, s: m.Sensors, what: str) -> ControllerFault:
-        return ControllerFault(f"robot {self.robot_id}, step {s.step} (t = {s.t:.2f} s): controller "
+    def _fault(self, s: m.Sensors, what: str) -> ControllerFailed:
+        return ControllerFailed(f"robot {self.robot_id}, step {s.step} (t = {s.t:.2f} s): controller "
                                f"{self.spec.name} failed: {what}")
 
     def _outputs(self, s: m.Sensors, out: object) -> tuple[Move, dict, dict]:
-        """The controller's Output as wire objects; ControllerFault for a wrong type or a non-finite number."""
+        """The controller's Output as wire objects; ControllerFailed for a wrong type or a non-finite number."""
         if not (isinstance(out, tuple) and len(out) == 3):
             raise self._fault(s, f"step returned {type(out).__name__}, not Output(move, payload, telemetry)")
         move, payload, telemetry = out if isinstance(out, Output) else Output(*out)

@@ -1,17 +1,20 @@
 """`plume-bench`: benchmarks (not tests), each measuring its baseline in the same run.
 
-  plume-bench field                      one field step, ours vs py-pde on the same grid, as a ratio
-  plume-bench bus --robots 10,30,100     full co-simulation steps/s vs a bare barrier at each N
-  plume-bench errors --robots 3,10,30    the paper's errors at the end of the run against N
+  plume-bench field                      one field step: ours (numba), ours (numpy, the reference), py-pde
+  plume-bench bus --robots 10,30,100     full co-simulation steps/s vs our bare barrier and HELICS's, at each N
   plume-bench bus --robots 10,30 --acl   ... and the same run again with access control, side by side
+  plume-bench memory --robots 30,100     PSS per process by role during a run
+  plume-bench errors --robots 5,10,30    the paper's errors at the end of the run against N
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.cli import Parser, guarded, positive_int
@@ -28,12 +31,31 @@ def _robot_list(s: str) -> list[int]:
     return out
 
 
-def full_run_rate(n: int, steps: int, scenario: str, workdir: Path,
-                  secure: bool = False) -> tuple[float, float, dict[str, float]]:
-    """(steps per second, wall seconds, CPU ms per step by role) of the full co-simulation over `steps` steps.
+def pss_mib(pid: int) -> float | None:
+    """Proportional set size of a process (MiB), from /proc/PID/smaps_rollup: shared pages (the Python, numpy and
+    zenoh libraries every robot maps) are divided among the processes that share them, so it adds up."""
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
 
-    CPU per step is what each process used after joining the run (its Stats), divided by the steps; the
-    router is this process (its CPU during the steps). `secure`: with plume-up's credentials and access control."""
+
+@dataclass
+class FullRun:
+    rate: float                 # steps per second over the steps after the first few
+    wall: float                 # seconds from start to the end of the run
+    cpu: dict[str, float]       # CPU ms per step by role (robots: all together)
+    pss: dict[str, list[float]] = field(default_factory=dict)  # MiB by role, sampled half-way
+
+
+def full_run_rate(n: int, steps: int, scenario: str, workdir: Path, secure: bool = False) -> FullRun:
+    """Steps per second, wall seconds, CPU per step and PSS by role of the full co-simulation over `steps` steps.
+
+    CPU per step is what each process used between two ticks (from /proc), divided by the steps between them; the
+    router is this process. `secure`: with plume-up's credentials and access control."""
     from schemas import messages as m  # noqa: PLC0415
     from schemas.keys import Keys  # noqa: PLC0415
     from schemas.scenario import load, with_overrides  # noqa: PLC0415
@@ -55,7 +77,9 @@ def full_run_rate(n: int, steps: int, scenario: str, workdir: Path,
         node.subscribe(keys("stop"))
         kids = start_children(sc, endpoint, keys.prefix, out, log, joined=Joined(node, keys))  # paced: 300 robots join
         marks: dict[int, float] = {}
-        cpu0 = None
+        first = min(10, steps // 4)
+        cpu: dict[int, dict[str, float]] = {}
+        pss: dict[str, list[float]] = {}
         try:
             while True:
                 ev = node.recv(300)
@@ -68,27 +92,39 @@ def full_run_rate(n: int, steps: int, scenario: str, workdir: Path,
                     break
                 if key != keys("tick"):
                     continue
-                marks[m.decoder(m.Tick).decode(data).step] = time.perf_counter()
-                if cpu0 is None:
-                    cpu0 = time.process_time()
-            router_cpu = time.process_time() - cpu0
+                k = m.decoder(m.Tick).decode(data).step
+                marks[k] = time.perf_counter()
+                if k in (first, steps):  # CPU of every process between these two ticks: the steps' own cost
+                    cpu[k] = _cpu_by_role(kids)
+                if k == steps // 2:
+                    pss = {"router": [pss_mib(os.getpid()) or 0.0]}
+                    for kid in kids:
+                        role = "robot" if kid.name.startswith("robot-") else kid.name
+                        if (v := pss_mib(kid.proc.pid)) is not None:
+                            pss.setdefault(role, []).append(v)
         finally:
             stop_children(kids)
-    first = min(10, steps // 4)
     rate = (steps - first) / (marks[steps] - marks[first])
-    return rate, time.monotonic() - t0, cpu_per_step(out, keys, steps, router_cpu)
+    per_step = {role: 1e3 * (cpu[steps].get(role, 0.0) - v) / (steps - first) for role, v in cpu[first].items()}
+    return FullRun(rate, time.monotonic() - t0, per_step, pss)
 
 
-def cpu_per_step(out: Path, keys, steps: int, router_cpu: float) -> dict[str, float]:
-    from recordings.mcap_io import read_recording  # noqa: PLC0415
-    from schemas import messages as m  # noqa: PLC0415
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (all its threads), from /proc/PID/stat."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return 0.0
 
-    rec = read_recording(out)
-    per: dict[str, float] = {"router": router_cpu}
-    for st in rec.decoded("stats", m.Stats):
-        role = "robots" if st.source.startswith("robot-") else st.source
-        per[role] = per.get(role, 0.0) + st.cpu_s - st.cpu_ready_s
-    return {k: 1e3 * v / steps for k, v in per.items()}
+
+def _cpu_by_role(kids) -> dict[str, float]:
+    """CPU seconds so far by role: each participant, the robots together, and this process (the router)."""
+    out = {"router": _cpu_s(os.getpid())}
+    for kid in kids:
+        role = "robots" if kid.name.startswith("robot-") else kid.name
+        out[role] = out.get(role, 0.0) + _cpu_s(kid.proc.pid)
+    return out
 
 
 def bare_barrier_rate(n: int, ticks: int) -> float:
@@ -101,23 +137,66 @@ def bare_barrier_rate(n: int, ticks: int) -> float:
         return measure(node, Keys(f"barrier{n}"), endpoint, n, ticks)
 
 
+def helics_rate(n: int, steps: int) -> float | None:
+    """HELICS's empty star barrier with n + 1 federates (services.coordinator.bench_helics); None without helics."""
+    from services.coordinator.bench_helics import helics_barrier_rate  # noqa: PLC0415
+
+    try:
+        return helics_barrier_rate(n, steps)
+    except ImportError:
+        return None
+
+
+def _median(values: list[float]) -> float:
+    import statistics  # noqa: PLC0415
+
+    return statistics.median(values) if values else float("nan")
+
+
 def bus(a: argparse.Namespace) -> int:
+    """Each N: our bare barrier, HELICS's empty barrier and our full step, in turn, in the same run."""
     from schemas.scenario import load  # noqa: PLC0415
 
     dt = load(a.scenario).clock.dt
-    print(f"plume-bench bus: scenario {a.scenario}, {a.steps} steps per run, dt = {dt:g} s")
+    print(f"plume-bench bus: scenario {a.scenario}, {a.steps} steps per run, dt = {dt:g} s; each N measures our "
+          "bare barrier, HELICS's empty star barrier (1 + N federates, TCP core) and our full step in turn")
     acl_head = (f" | {'median steps/s: plain':>21} {'ACL':>6} {'ACL/plain':>9} | router CPU ms/step: plain, ACL"
                 if a.acl else "")
-    print(f"{'robots':>6} {'steps/s':>9} {'RTF':>6} {'barrier ticks/s':>16} {'step/barrier':>13} {'wall s':>7}"
-          f"   CPU ms per step: env, robots (all), coordinator, router{acl_head}")
+    print(f"{'robots':>6} {'steps/s':>8} {'RTF':>5} {'barrier/s':>9} {'HELICS/s':>9} {'full/HELICS':>11} "
+          f"{'barrier/full':>12} {'wall s':>7}   CPU ms per step: env, robots (all), coordinator, recorder, router"
+          f"{acl_head}")
     with tempfile.TemporaryDirectory(prefix="plume-bench-") as tmp:
         for n in a.robots:
             barrier = bare_barrier_rate(n, a.steps)
-            rate, wall, cpu = full_run_rate(n, a.steps, a.scenario, Path(tmp))
-            where = ", ".join(f"{cpu.get(k, 0.0):.2f}" for k in ("env", "robots", "coordinator", "router"))
-            with_acl = acl_columns(n, a, Path(tmp), (rate, wall, cpu)) if a.acl else ""
-            print(f"{n:>6} {rate:>9.1f} {rate * dt:>6.2f} {barrier:>16.1f} {barrier / rate:>13.2f} {wall:>7.1f}"
-                  f"   {where}{with_acl}", flush=True)
+            helics = None if a.no_helics else helics_rate(n, a.steps)
+            run = full_run_rate(n, a.steps, a.scenario, Path(tmp))
+            cpu = run.cpu
+            where = ", ".join(f"{cpu.get(k, 0.0):.2f}" for k in ("env", "robots", "coordinator", "recorder",
+                                                                   "router"))
+            h = f"{helics:>9.1f} {run.rate / helics:>11.2f}" if helics else f"{'-':>9} {'-':>11}"
+            with_acl = acl_columns(n, a, Path(tmp), run) if a.acl else ""
+            print(f"{n:>6} {run.rate:>8.1f} {run.rate * dt:>5.2f} {barrier:>9.1f} {h} {barrier / run.rate:>12.2f} "
+                  f"{run.wall:>7.1f}   {where}{with_acl}", flush=True)
+    if helics is None and not a.no_helics:
+        print("(HELICS is not installed: pip install 'plume-cosim[bench]')")
+    return 0
+
+
+def memory(a: argparse.Namespace) -> int:
+    """PSS per process by role, sampled half-way through a full run of each N (plume-up's processes)."""
+    print(f"plume-bench memory: proportional set size (MiB, /proc/PID/smaps_rollup) half-way through a "
+          f"{a.steps}-step run of {a.scenario}; shared libraries are counted once, divided among their users")
+    print(f"{'robots':>6} {'robot (median)':>15} {'robots (all)':>13} {'env':>6} {'recorder':>9} "
+          f"{'coordinator':>12} {'router':>7} {'total':>7}")
+    with tempfile.TemporaryDirectory(prefix="plume-bench-") as tmp:
+        for n in a.robots:
+            pss = full_run_rate(n, a.steps, a.scenario, Path(tmp)).pss
+            total = sum(sum(v) for v in pss.values())
+            one = {k: _median(v) for k, v in pss.items()}
+            print(f"{n:>6} {one.get('robot', float('nan')):>15.1f} {sum(pss.get('robot', [])):>13.0f} "
+                  f"{one.get('env', float('nan')):>6.1f} {one.get('recorder', float('nan')):>9.1f} "
+                  f"{one.get('coordinator', float('nan')):>12.1f} {one.get('router', float('nan')):>7.1f} "
+                  f"{total:>7.0f}", flush=True)
     return 0
 
 
@@ -131,8 +210,8 @@ def acl_columns(n: int, a: argparse.Namespace, workdir: Path, first: tuple) -> s
         secure.append(full_run_rate(n, a.steps, a.scenario, workdir, secure=True))
         if i + 1 < a.pairs:
             plain.append(full_run_rate(n, a.steps, a.scenario, workdir))
-    rp, ra = (statistics.median(r[0] for r in runs) for runs in (plain, secure))
-    cp, ca = (statistics.median(r[2].get("router", 0.0) for r in runs) for runs in (plain, secure))
+    rp, ra = (statistics.median(r.rate for r in runs) for runs in (plain, secure))
+    cp, ca = (statistics.median(r.cpu.get("router", 0.0) for r in runs) for runs in (plain, secure))
     return f" | {rp:>21.1f} {ra:>6.1f} {ra / rp:>9.2f} | {cp:.2f}, {ca:.2f}"
 
 
@@ -147,11 +226,18 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--acl", action="store_true",
                    help="also run each N with access control (plume-up's default) and show both rates")
     b.add_argument("--pairs", type=positive_int, default=3, help="with --acl: plain/ACL run pairs per N (default 3)")
+    b.add_argument("--no-helics", action="store_true", help="leave HELICS's barrier out")
+    mem = sub.add_parser("memory", help="PSS per process by role, half-way through a run")
+    mem.add_argument("--robots", type=_robot_list, default=[30, 100], help="comma-separated N (default 30,100)")
+    mem.add_argument("--steps", type=positive_int, default=200, help="steps per run (default 200)")
+    mem.add_argument("--scenario", default="paper-multi")
     e = sub.add_parser("errors", help="the paper's indices at the end of the run against N (plume-sim)")
     e.add_argument("--robots", type=_robot_list, default=[5, 10, 20, 30, 50, 100],
                    help="comma-separated N (default 5,10,20,30,50,100)")
     e.add_argument("--scenario", default="paper-multi")
     e.add_argument("--plot", type=Path, default=None, metavar="FILE.png", help="also draw both errors against N")
+    e.add_argument("--controller", action="append", default=[], metavar="NAME",
+                   help="also run this controller beside the default paper one (repeatable), e.g. --controller arc")
     args = sys.argv[1:] if argv is None else argv
     if args[:1] == ["field"]:
         from services.environment.bench_field import main as field  # noqa: PLC0415
@@ -161,10 +247,12 @@ def main(argv: list[str] | None = None) -> int:
 
     def body() -> int:
         if a.what == "errors":
-            from services.coordinator.scaling import run  # noqa: PLC0415
+            from services.coordinator.errors import run  # noqa: PLC0415
 
-            run(a.robots, a.scenario, a.plot)
+            run(a.robots, a.scenario, a.plot, controllers=a.controller)
             return 0
+        if a.what == "memory":
+            return memory(a)
         if a.what != "bus":
             raise UsageError(f"unknown benchmark {a.what}")
         return bus(a)

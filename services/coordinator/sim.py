@@ -31,10 +31,10 @@ from schemas import messages as m
 from schemas.keys import Keys
 from schemas.scenario import Scenario, with_overrides
 from services.agent.controller import ControllerError, Spec
-from services.agent.robot import ControllerFault, make_robots
+from services.agent.robot import ControllerFailed, make_robots
 from services.cli import Parser, add_scenario_args, guarded, scenario_from_args
-from services.errors import EXIT_FAILED, UsageError
 from services.environment.world import World
+from services.errors import EXIT_FAILED, UsageError
 
 
 class Observer(Protocol):
@@ -154,7 +154,7 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
             world.apply(cmds)
             world.advance()
             inbox = nxt
-    except ControllerFault as e:
+    except ControllerFailed as e:
         ok, reason = False, str(e)
         put(keys("diagnostics"), m.Diagnostic, m.Diagnostic(step=k, t=world.step_time(k), source="plume-sim",
                                                              level="error", event="controller failed",

@@ -132,7 +132,7 @@ def run(jobs: list[Job | str], workers: int, progress: bool = True) -> list[dict
         for f in as_completed(futures):
             rows[futures[f]] = f.result()
             bar.update()
-    return [rows[n] if n in rows else {"label": j, "error": "not used by one robot"} for n, j in enumerate(jobs)]
+    return [rows.get(n, {"label": j, "error": "not used by one robot"}) for n, j in enumerate(jobs)]
 
 
 def _cell(v: object, fmt: str) -> str:

@@ -2,9 +2,9 @@
 
 It reads everything under the run's prefix from one inbox (`<prefix>/**`, a zenoh FIFO channel on its own
 thread) and writes each sample on the channel of its key with the exact schema of what it carries
-(`recordings.observers.McapObserver`): log time is the simulation time of the message's step, publish time the
-wall clock when it arrived. A payload that does not decode as its key's type is still recorded, on the
-`<prefix>/rejected` channel with the key and the reason, so the file keeps all traffic and every channel
+(`recordings.observers.McapObserver`): log time is the simulation time of the message's step; publish time is
+the same, or in a real-time run (`clock.real_time` > 0, hardware in the loop) the wall clock when it arrived. A
+payload that does not decode as its key's type is still recorded, on the `<prefix>/rejected` channel with the key and the reason, so the file keeps all traffic and every channel
 validates against its schema. After each sample come the views it completes, in the file and, with a port, on
 a live Foxglove WebSocket (`services.recorder.live`): the same views. After Stop, the recorder waits until
 every participant still running has sent its Stats (its last message), then finishes the file.
@@ -35,7 +35,7 @@ from services.bus import BusParams, Node
 from services.errors import EXIT_FAILED, UsageError
 from services.node import COORDINATOR_LOST, ENDINGS, Reporter, handle_signals, join, watch_coordinator
 
-CHUNK_SIZE = 256 * 1024   # bytes of messages (before compression) per chunk
+CHUNK_SIZE = 1024 * 1024  # bytes of messages (before compression) per chunk, at most (FLUSH_EVERY_S closes it first)
 FLUSH_EVERY_S = 0.5       # wall time: the chunk in progress is closed and written at least this often
 STATS_WAIT_S = 10.0       # after the Stop: how long the participants' last Stats may take, plus ...
 STATS_WAIT_PER_ROBOT_S = 0.1  # ... this per robot (300 robots leaving at once on 2 cores take a while) ...
@@ -55,8 +55,9 @@ class Rejected(msgspec.Struct, frozen=True):
 class Recorder:
     """Writes each sample as it came, then the views it completes (the file, and the live server)."""
 
-    def __init__(self, out: McapObserver, keys: Keys, flush_every: float = FLUSH_EVERY_S) -> None:
-        self.out, self.keys, self.flush_every = out, keys, flush_every
+    def __init__(self, out: McapObserver, keys: Keys, flush_every: float = FLUSH_EVERY_S,
+                 wall_clock: bool = False) -> None:
+        self.out, self.keys, self.flush_every, self.wall_clock = out, keys, flush_every, wall_clock
         self._rejected = schema_bytes(Rejected)
         self._unflushed, self._flushed_at = False, time.monotonic()
         self.step, self.t = 0, 0.0
@@ -66,7 +67,7 @@ class Recorder:
         """Write one sample (OSError if the file cannot take it); its decoded message, None if rejected."""
         msg, reason = decode(self.keys, key, data)
         self._unflushed = True
-        wall = time.time_ns()
+        wall = time.time_ns() if self.wall_clock else None
         if msg is None:
             self.out.handle_raw(self.keys("rejected"), "plume.Rejected", self._rejected,
                                 m.encode(Rejected(key, reason or "", data)), wall)
@@ -157,7 +158,7 @@ def run(sc: Scenario | None, out: Path, params: BusParams, prefix: str = "plume"
                 except LiveError as e:
                     raise UsageError(str(e)) from None
                 obs.on_view = live.publish
-            rec = Recorder(obs, keys)
+            rec = Recorder(obs, keys, wall_clock=sc.clock.real_time > 0)
             node.listen(keys.everything, keys.wake("recorder"), INBOX_SAMPLES)
             watch_coordinator(node, keys)
             node.token(keys.alive("recorder"))

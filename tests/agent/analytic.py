@@ -127,7 +127,7 @@ class Run:
 
     t, x, theta, c: the states 0..K (shapes (K+1,), (K+1, n, 2), (K+1, n), (K+1, n)), c the true
     concentration at the robots; x_hat[k] the estimate the robots held at state k, x_hat[0] = x[0].
-    Per step 0..K-1: u, tau (K, n, 2), k4 (K, n), mode (K, n) str, saturated, switched (K, n) bool.
+    Per step 0..K-1: tau (K, n, 2), k4 (K, n), mode (K, n) str, saturated, switched (K, n) bool.
     """
 
     t: np.ndarray
@@ -135,7 +135,6 @@ class Run:
     theta: np.ndarray
     c: np.ndarray
     x_hat: np.ndarray
-    u: np.ndarray
     tau: np.ndarray
     k4: np.ndarray
     mode: np.ndarray
@@ -157,7 +156,7 @@ def simulate(field: Field, control: Control, *, dt: float, k: float, x0: np.ndar
     for a in agents:
         a.set_topology(ids, 0)
     xs, thetas, cs, x_hats = [x], [theta], [], [x]
-    per_step: dict[str, list] = {f: [] for f in ("u", "tau", "k4", "mode", "saturated", "switched")}
+    per_step: dict[str, list] = {f: [] for f in ("tau", "k4", "mode", "saturated", "switched")}
     outbox: list[NeighbourMsg] = []
     for step in range(steps):
         t = t0 + step * dt
@@ -185,8 +184,7 @@ def simulate(field: Field, control: Control, *, dt: float, k: float, x0: np.ndar
         thetas.append(theta)
         x_hats.append(np.array([_xy(cm.telemetry.get("x_hat"), x[j]) for j, cm in enumerate(cmds)]))
         for f, values in per_step.items():
-            values.append([(cm.tau.x, cm.tau.y) if f == "tau" else _xy(cm.telemetry.get(f), None) if f == "u"
-                           else cm.telemetry.get(f) for cm in cmds])
+            values.append([(cm.tau.x, cm.tau.y) if f == "tau" else cm.telemetry.get(f) for cm in cmds])
     cs.append(field.sample(x, t0 + steps * dt)[0])
     return Run(t=t0 + dt * np.arange(steps + 1), x=np.array(xs), theta=np.array(thetas), c=np.array(cs),
                x_hat=np.array(x_hats), **{f: np.array(vals) for f, vals in per_step.items()})

@@ -34,7 +34,7 @@ def test_a_rotates_the_gradient_onto_the_unit_tangent():
     t = laws.tangent(g)
     assert np.array_equal(laws.A, [[0.0, -1.0], [1.0, 0.0]])
     assert math.isclose(np.linalg.norm(t), 1.0, rel_tol=1e-15)
-    assert abs(t @ g) < 1e-16
+    assert abs(np.dot(t, g)) < 1e-16
 
 
 def test_robot_on_a_stationary_circular_front_stays():
@@ -61,10 +61,10 @@ def test_front_velocity_matches_a_moving_straight_front(n, v, lam):
     _, g, lap, vv = _at(field, x, t=0.7)
     n_hat = -g / np.linalg.norm(g)  # the front moves towards lower c, along +n here
     x_dot = laws.front_velocity(g, lap, vv, 1.25, K)
-    assert math.isclose(x_dot @ n_hat, field.speed, rel_tol=1e-12, abs_tol=1e-14)
-    assert math.isclose(x_dot @ laws.tangent(g), 1.25, rel_tol=1e-12)
+    assert math.isclose(np.dot(x_dot, n_hat), field.speed, rel_tol=1e-12, abs_tol=1e-14)
+    assert math.isclose(np.dot(x_dot, laws.tangent(g)), 1.25, rel_tol=1e-12)
     printed = laws.front_velocity(g, lap, vv, 1.25, K, advection="printed")
-    assert math.isclose(printed @ n_hat, field.speed - 2 * float(np.dot(v, n)), abs_tol=1e-12)
+    assert math.isclose(np.dot(printed, n_hat), field.speed - 2 * float(np.dot(v, n)), abs_tol=1e-12)
 
 
 def test_remark3_gain_far_from_and_on_the_front():
@@ -85,13 +85,13 @@ def test_capped_gain_is_deadbeat_on_a_linear_field():
     innov = laws.innovation(x_r, c_r, g, x_hat, C0)
     k3 = laws.k3_adaptive(innov, g, 1.0, dt)
     assert k3 == laws.k3_limit(g, dt)
-    x_hat_next = x_hat + dt * laws.observer(x_r, c_r, g, 0.0, np.zeros(2), x_hat, 0.0, K, C0, k3)
+    x_hat_next = x_hat + dt * np.asarray(laws.observer(x_r, c_r, g, 0.0, np.zeros(2), x_hat, 0.0, K, C0, k3))
     assert abs(laws.innovation(x_r, c_r, g, x_hat_next, C0)) < 1e-17
 
 
 def test_printed_18_repels_and_default_attracts():
     g = np.array([-1.0, 0.0])  # tangent A g = (0, -1)
-    t = laws.tangent(g)
+    t = np.asarray(laws.tangent(g))
     x_other = np.array([0.0, 0.0])
     x_i = x_other + 0.5 * t  # robot i is ahead of its partner along t
     paper = laws.k4_boundary(x_i, x_other, g, 20.0, "printed")
@@ -104,14 +104,14 @@ def test_printed_18_repels_and_default_attracts():
 def test_printed_19c_equals_default_on_a_straight_front_only():
     k5 = 5.0
     g = np.array([0.0, -0.3])  # straight front: the same gradient at every robot
-    a = laws.A @ g
+    a = np.asarray(laws.A) @ g
     xs = [np.array([0.0, 1.0]), np.array([1.5, 1.0]), np.array([2.0, 1.0])]  # on the front, unevenly
     for shift in (np.zeros(2), np.array([50.0, 50.0])):
         p, i, q = (x + shift for x in xs)
         paper = laws.k4_follower(p, a, i, g, q, a, k5, "printed")
         default = laws.k4_follower(p, a, i, g, q, a, k5)
         assert paper == pytest.approx(default, rel=1e-12, abs=1e-12)
-        assert default == pytest.approx(k5 * ((p - i) + (q - i)) @ laws.tangent(g))
+        assert default == pytest.approx(k5 * np.dot((p - i) + (q - i), laws.tangent(g)))
     # on a circle the printed law sees the origin: shift the three robots and it changes, the default does not
     field = analytic.RadialField(center=(0.0, 0.0))
     rho = field.front_radius(C0)
@@ -121,7 +121,7 @@ def test_printed_19c_equals_default_on_a_straight_front_only():
         f = analytic.RadialField(center=shift)
         x = pts + np.asarray(shift)
         _, gs, _, _ = f.sample(x, 0.0)
-        args = (x[0], laws.A @ gs[0], x[1], gs[1], x[2], laws.A @ gs[2], k5)
+        args = (x[0], np.asarray(laws.A) @ gs[0], x[1], gs[1], x[2], np.asarray(laws.A) @ gs[2], k5)
         got[shift] = (laws.k4_follower(*args, follower="printed"), laws.k4_follower(*args))
     default = got[(0.0, 0.0)][1]
     assert default < 0  # the middle robot is nearer robot i+1: it moves back along t
@@ -135,7 +135,7 @@ def test_body_velocity_inverts_the_kinematics():
     u = np.array([0.7, -1.3])
     for theta in (0.0, 1.0, -2.5, 7.0):
         tau = laws.body_velocity(u, theta)
-        assert np.allclose(laws.rotation(theta) @ tau, u, rtol=0, atol=1e-15)  # (2) with (3) gives (4)
+        assert np.allclose(laws.rotate(tau, theta), u, rtol=0, atol=1e-15)  # (2) with (3) gives (4)
 
 
 def test_heading_law():
@@ -151,9 +151,9 @@ def test_saturation_flag_is_set_exactly_when_exceeded():
         u_sat, flag = laws.saturate(u, 1.0)
         assert flag == (np.linalg.norm(u) > 1.0)
         assert np.linalg.norm(u_sat) <= 1.0 + 1e-15
-        assert np.allclose(u_sat / np.linalg.norm(u_sat), u / np.linalg.norm(u))
+        assert np.allclose(np.asarray(u_sat) / np.linalg.norm(u_sat), u / np.linalg.norm(u))
     u = np.array([30.0, 40.0])
-    assert laws.saturate(u, None) == (u, False)
+    assert laws.saturate(u, None) == ((30.0, 40.0), False)
 
 
 def test_off_plume_modes_and_climb_speed():

@@ -77,7 +77,6 @@ def test_first_step_of_a_single_robot_by_hand():
     tel = cmd.telemetry
     assert out == []
     assert (tel["mode"], tel["k4"], tel["switched"], tel["saturated"]) == ("track", 2.0, False, False)
-    assert _xy(tel["u"]) == pytest.approx((ux, uy), rel=1e-12)
     assert _xy(tel["x_hat"]) == pytest.approx((1.0 + DT * ux, 2.0 + DT * uy), rel=1e-14)
     ct, st = math.cos(theta), math.sin(theta)
     assert (cmd.tau.x, cmd.tau.y) == pytest.approx((ct * ux + st * uy, -st * ux + ct * uy), rel=1e-12)
@@ -92,8 +91,9 @@ def test_payloads_carry_the_new_estimate_and_tangent():
     assert cmd.telemetry["k4"] == 0.0  # a follower has no messages at step 0
     assert [(m.receiver, m.sender, m.step, m.kind) for m in out] == [(1, 2, 0, "plume.PaperPayload"),
                                                                      (3, 2, 0, "plume.PaperPayload")]
-    assert all(m.payload["x_hat"] == cmd.telemetry["x_hat"] and _xy(m.payload["a_grad_c"]) == (-0.05, -0.1)
-               for m in out)
+    assert all(m.payload == {"x_hat": cmd.telemetry["x_hat"]} for m in out)  # A grad c only for printed (19c)
+    printed = _robot(2, ids, follower="printed").step(s, {})[1]
+    assert all(_xy(m.payload["a_grad_c"]) == (-0.05, -0.1) for m in printed)
     assert _robot(1, ids).step(_sensors(1, 0), {})[0].telemetry["k4"] == 3.0
     c_last, out_last = _robot(3, ids).step(_sensors(3, 0), {})
     assert c_last.telemetry["k4"] == -3.0 and [m.receiver for m in out_last] == [2, 1]
@@ -132,8 +132,10 @@ def test_off_plume_hold_and_climb_never_nan():
         t = cmd.telemetry
         assert t["mode"] == mode
         assert math.hypot(cmd.tau.x, cmd.tau.y) == pytest.approx(speed)
-        assert _xy(t["x_hat"]) == pytest.approx((1.0 + DT * t["u"]["x"], 2.0 + DT * t["u"]["y"]))  # follows x_r
-        assert all(math.isfinite(v) for v in (*_xy(out[0].payload["x_hat"]), *_xy(out[0].payload["a_grad_c"])))
+        ct, st = math.cos(s.theta), math.sin(s.theta)  # the world-frame velocity R(theta) tau
+        u = (ct * cmd.tau.x - st * cmd.tau.y, st * cmd.tau.x + ct * cmd.tau.y)
+        assert _xy(t["x_hat"]) == pytest.approx((1.0 + DT * u[0], 2.0 + DT * u[1]))  # x_hat follows the robot
+        assert all(math.isfinite(v) for v in _xy(out[0].payload["x_hat"]))
 
 
 def test_printed_controller_forces_every_printed_form():
@@ -195,11 +197,15 @@ def test_trajectory_does_not_depend_on_the_heading_law():
 def test_saturation_bounds_the_command_and_flags_it():
     v_max = 3.03  # the law asks for 3.00-3.07 m/s here: patrol 3 m/s plus the normal correction
     run = _puff_single(steps=300, v_max=v_max)
-    speed_u = np.linalg.norm(run.u[:, 0], axis=1)
+    free = _puff_single(steps=300)  # the same law without a limit: what it asks for, step by step, until they part
     speed_tau = np.linalg.norm(run.tau[:, 0], axis=1)
+    asked = np.linalg.norm(free.tau[:, 0], axis=1)
+    flags = run.saturated[:, 0].astype(bool)
     assert np.all(speed_tau <= v_max * (1 + 1e-12))
-    assert np.array_equal(run.saturated[:, 0], speed_u > v_max)
-    assert 0 < run.saturated.sum() < len(run.saturated)
+    assert np.allclose(speed_tau[flags], v_max, rtol=1e-12)  # cut to v_max exactly where flagged
+    first = int(np.argmax(flags))
+    assert asked[first] > v_max and np.all(asked[:first] <= v_max)  # the first cut is where the law first asks more
+    assert 0 < flags.sum() < len(flags)
 
 
 # -- chains, closed loop --------------------------------------------------------------------------------

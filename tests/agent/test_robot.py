@@ -13,7 +13,7 @@ import pytest
 from schemas.messages import NeighbourMsg, Sensors, Vec2
 from schemas.scenario import Robots
 from services.agent.controller import ControllerError, Foreign, Move, Output, Spec, load, steer
-from services.agent.robot import ControllerFault, Robot, chain_neighbours, place_in
+from services.agent.robot import ControllerFailed, Robot, chain_neighbours, place_in
 
 DT = 0.01
 
@@ -169,7 +169,7 @@ def test_topology_set_ahead_of_time_waits_for_its_step():
 ])
 def test_a_failing_controller_is_one_line_naming_the_robot_and_the_step(fail, says):
     r = _robot(4, [4], fail=fail)
-    with pytest.raises(ControllerFault) as e:
+    with pytest.raises(ControllerFailed) as e:
         r.step(_sensors(4, 0), {})
     msg = str(e.value)
     assert "robot 4, step 0" in msg and says in msg and "\n" not in msg
@@ -188,7 +188,7 @@ def test_nan_in_the_telemetry_does_not_reach_the_wire():
     spec = Spec("nan-out", NanOut, EchoPayload, T, None)
     r = Robot(1, spec, NanOut(1, None, DT))
     r.set_topology([1], 0)
-    with pytest.raises(ControllerFault, match="NaN or an infinity"):
+    with pytest.raises(ControllerFailed, match="NaN or an infinity"):
         r.step(_sensors(1, 0), {})
 
 
@@ -219,7 +219,7 @@ def test_params_are_decoded_into_the_controllers_struct(tmp_path):
                  "    def __init__(self, i, params, dt):\n        self.speed = params.own.speed\n")
     spec = load(f"{f}:C")
     assert spec.make(1, Robots(count=1, params={"speed": 2.5}), 0.5, DT).speed == 2.5
-    with pytest.raises(ControllerError, match="robots.params"):
+    with pytest.raises(ControllerError, match=r"robots\.params"):
         spec.make(1, Robots(count=1, params={"speed": "fast"}), 0.5, DT)
 
 

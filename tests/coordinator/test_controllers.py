@@ -56,7 +56,7 @@ def test_readme_controller_runs_in_plume_sim_and_plume_up_alike(tmp_path):
     common = ["--scenario", "paper-multi", "--robots", "3", "--duration", "1.5", "--controller", f"{f}:Patrol"]
     sim = _run([*SIM, *common, "--out", str(tmp_path / "sim.mcap"), "-q"], 300, cwd=tmp_path)
     assert sim.returncode == 0, sim.stderr[-2000:]
-    up = _run([*UP, *[a for a in common if a != "--scenario" and a != "paper-multi"], "--out",
+    up = _run([*UP, *[a for a in common if a not in {"--scenario", "paper-multi"}], "--out",
                str(tmp_path / "up.mcap"), "--no-progress", "--json"], 300, cwd=tmp_path)
     assert up.returncode == 0, up.stderr[-2000:]
     assert _truth(tmp_path / "up.mcap") == _truth(tmp_path / "sim.mcap")
@@ -166,7 +166,7 @@ def _tick_to_done(path: Path) -> tuple[int, int]:
 
 
 def test_real_time_pacing_follows_the_wall_clock(tmp_path):
-    """--real-time 0.25: 1 simulated second takes 4 s of wall time (the issue's check: 5 robots at 0.5, 10 s, 20 +- 1 s);
+    """--real-time 0.25: 1 simulated second takes 4 s of wall time (the issue's check: 5 robots at 0.5, 20 +- 1 s);
     a factor the machine cannot keep is a diagnostic, never a silent slow-down."""
     out = tmp_path / "rt.mcap"
     r = _run([*UP, "--robots", "2", "--duration", "1", "--real-time", "0.25", "--out", str(out), "--no-progress"], 300)

@@ -1,10 +1,16 @@
-"""Golden runs: the decoded /truth of three short runs, pinned by hash.
+"""Golden runs: the decoded /truth of three short runs, pinned by hash, and a trajectory from the first plan.
 
-The hashes were computed with the commit the controller interface started from (4e61374, `plume-sim` with
-`--law default`, `--law paper` and with sensor noise), so they show that turning the paper's laws into
-controllers, the new wire format and the fast field step changed nothing the robots or the field do. The
-scenario uses a uniform flow, so the flow solver cannot move it. A change that alters the physics or the laws
-must regenerate them (`python -m tests.golden.test_golden`) and say why in its commit message.
+History of the hashes (the scenario uses a uniform flow, so the flow solver cannot move them):
+- computed with the commit the controller interface started from (4e61374, `plume-sim` with `--law default`,
+  `--law paper` and with sensor noise); the controller interface, wire protocol 2 and the numba field step
+  reproduced them bit for bit (commits 5b5d6ae..cb81050);
+- regenerated when the laws moved from numpy arrays to plain floats (speed: a follower's step took 173 us):
+  numpy's 2-vector dot products go through OpenBLAS, which fuses multiply-adds, so the last bit of some
+  products changed. Against the 4e61374 run the positions differ by at most 1.8e-15 m (working method),
+  9.5e-11 m ((18) and (19c) as printed, which amplify rounding) and 3.6e-15 m (noise), and
+  `test_trajectory_is_the_first_plans` keeps that check.
+A change that alters the physics or the laws regenerates them (`python -m tests.golden.test_golden`) and says
+why, here and in its commit message.
 """
 
 from __future__ import annotations
@@ -21,12 +27,23 @@ from services.coordinator.sim import simulate
 SCENARIO = Path(__file__).with_name("uniform-team.toml")
 # (name, --set overrides, sha256 of the decoded /truth)
 GOLDEN = [
-    ("working method", {}, "7aa80af1cd1539b54fd121c92f123538e7538cddccc67eb6dc717ad0a741e217"),
+    ("working method", {}, "26d7a579384c5a7576757587cd17f8f194921692c27dcae72dcd1810fa78dd4e"),
     ("(18) and (19c) as printed", {"robots.control.follower": "printed", "robots.control.boundary": "printed"},
-     "8a8cdf4717c2d8242456626118de8baa916f18aa6d7ad913515667f5c197e620"),
+     "1371d956f20eb3ac432d0a55c721fdb88eb45553ba555be1be5b316b715c99fc"),
     ("sensor noise, seed 3", {"robots.noise.c": 0.002, "robots.noise.grad_c": 0.002, "seed": 3},
-     "418ff791abc126a553999f4e32ba35a1925b083c754b0bfebfc29671930e4754"),
+     "d0baf9bdff792e4350bdd98accb8ea0d8f80d5575a57c728dbe01d59ec15627e"),
 ]
+# The 8 robots' positions at steps 250 and 499 of the working method's run at 4e61374 (its /truth, repr'd).
+FIRST_PLAN = {
+    250: [(13.559219089856295, 5.418659370302506), (13.629361578840731, 7.925765572675234),
+          (11.944257574324794, 9.084691405344742), (10.207118362823355, 8.988002805594931),
+          (8.648245594001217, 8.57158004625228), (7.145455302695914, 7.811821623226331),
+          (6.382708055771, 6.039332104288594), (7.800774527037142, 4.157288394554023)],
+    499: [(10.980348316845612, 3.4362969642854546), (14.202705964677993, 4.837204603442795),
+          (14.631205356740763, 8.323383320756278), (11.608956923336468, 10.00727515843571),
+          (8.33476588925882, 9.18774739693988), (6.189860934211786, 6.667267454605699),
+          (7.768017569831824, 3.8150796463267787), (10.980348316845612, 3.4362969642854546)],
+}
 
 
 def truth_hash(truths) -> str:
@@ -40,16 +57,28 @@ def truth_hash(truths) -> str:
     return h.hexdigest()
 
 
-def golden_truth(settings: dict) -> str:
+def golden_run(settings: dict):
     sc = scenario.with_overrides(scenario.load(SCENARIO), settings=settings)
     run = simulate(sc)
     assert run.ok, run.reason
-    return truth_hash(run.collector.recording().truth())
+    return run.collector.recording().truth()
+
+
+def golden_truth(settings: dict) -> str:
+    return truth_hash(golden_run(settings))
 
 
 @pytest.mark.parametrize(("name", "settings", "digest"), GOLDEN, ids=[g[0] for g in GOLDEN])
 def test_decoded_truth_is_the_golden_one(name, settings, digest):
     assert golden_truth(settings) == digest
+
+
+def test_trajectory_is_the_first_plans():
+    """Within 1e-13 m of 4e61374's run (measured 1.8e-15 m: the rounding of a fused multiply-add)."""
+    truths = golden_run({})
+    for step, want in FIRST_PLAN.items():
+        got = [(p.x, p.y) for p in truths[step].x]
+        assert max(abs(a - b) for g, w in zip(got, want, strict=True) for a, b in zip(g, w, strict=True)) < 1e-13
 
 
 if __name__ == "__main__":

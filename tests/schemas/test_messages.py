@@ -133,14 +133,15 @@ def test_one_table_of_keys():
     assert K.kind_of(K("stats", name="robot-3")) is m.Stats
     for name, row in TABLE.items():  # every typed key maps back to its own row
         if row.kind is not None:
-            key = K(name, **{f: 3 for f in ("i", "j")}, **({"name": "env"} if "{name}" in row.template else {}))
+            key = K(name, **dict.fromkeys(("i", "j"), 3), **({"name": "env"} if "{name}" in row.template else {}))
             assert K.match(key)[0] == name
 
 
 def test_each_process_reads_one_inbox():
     """Robot i's step inputs (its sensors, its neighbours' payloads) are all under robot/i/in/**; the
     environment's (the tick, every command) under env/in/**."""
-    assert K("sensors", i=3).startswith(K.inbox("robot", 3)[:-2]) and K("neighbour", i=3, j=4).startswith("plume/robot/3/in/")
+    robot3 = K.inbox("robot", 3)[:-2]
+    assert K("sensors", i=3).startswith(robot3) and K("neighbour", i=3, j=4).startswith(robot3)
     assert K("tick").startswith(K.inbox("env")[:-2]) and K("cmd", i=9).startswith(K.inbox("env")[:-2])
     assert K("done").startswith(K.inbox("clock")[:-2])
 
