@@ -19,16 +19,41 @@ def template() -> dict:
     return json.loads(resources.files("recordings").joinpath("layout.json").read_text())
 
 
-def layout(keys: Keys, sc: Scenario) -> dict:
-    """The template with every `plume/...` topic moved under the run's prefix."""
+ROBOT_PLOT = "Plot!plumerobot1"
+
+
+def numeric_fields(schema: dict, at: str = "") -> list[str]:
+    """Dotted paths of the number and integer fields of a JSON Schema (objects followed, arrays not)."""
+    out = []
+    for name, sub in schema.get("properties", {}).items():
+        path = f"{at}.{name}" if at else name
+        if sub.get("type") in ("number", "integer"):
+            out.append(path)
+        elif sub.get("type") == "object":
+            out += numeric_fields(sub, path)
+    return out
+
+
+def layout(keys: Keys, sc: Scenario, telemetry_schema: dict | None = None) -> dict:
+    """The template with every `plume/...` topic moved under the run's prefix; with robot 1's telemetry schema
+    (from the run's Start), robot 1's plot shows that controller's first numeric telemetry fields (the template
+    shows the paper controller's)."""
     text = json.dumps(template())
     if keys.prefix != DEFAULT_PREFIX:
         text = text.replace(f'"{DEFAULT_PREFIX}/', f'"{keys.prefix}/')
-    return json.loads(text)
+    out = json.loads(text)
+    fields = numeric_fields(telemetry_schema or {})
+    if fields and "k4" not in fields:  # another controller than the paper's: plot what it reports
+        topic = keys("cmd", i=1)
+        out["configById"][ROBOT_PLOT]["title"] = "robot 1: telemetry"
+        out["configById"][ROBOT_PLOT]["paths"] = [
+            {"value": f"{topic}.telemetry.{f}", "enabled": True, "timestampMethod": "receiveTime", "label": f}
+            for f in fields[:3]]
+    return out
 
 
-def layout_bytes(keys: Keys, sc: Scenario) -> bytes:
-    return (json.dumps(layout(keys, sc), indent=1) + "\n").encode()
+def layout_bytes(keys: Keys, sc: Scenario, telemetry_schema: dict | None = None) -> bytes:
+    return (json.dumps(layout(keys, sc, telemetry_schema), indent=1) + "\n").encode()
 
 
 def layout_path(out: str | Path) -> Path:

@@ -44,16 +44,27 @@ class McapObserver:
         self._t_ns = 0
 
     def start(self, sc: Scenario, members: Sequence[m.Member] = ()) -> None:
+        """Metadata, the scenario as an attachment, and the layout: now if the members are known (in-process),
+        else when the run's Start arrives (the recorder) or at the end."""
         w = self.writer.start()
+        self.sc = sc
         for name, data in run_metadata(sc, self.producer, self.command, self.keys.prefix).items():
             w.add_metadata(name, data)
         w.add_attachment(f"{sc.name}.toml", "application/toml", scenario_toml(sc))
-        layout = layout_bytes(self.keys, sc)
-        w.add_attachment("layout.json", "application/json", layout)
-        layout_path(self.path).write_bytes(layout)
+        self._layout_done = False
+        if members:
+            self._layout(members)
         w.flush()
         if self.with_views:
             self.views = ViewBuilder.for_scenario(sc, self.keys)
+
+    def _layout(self, members: Sequence[m.Member]) -> None:
+        """The layout for this run's topics and robot 1's controller: beside the file, and attached to it."""
+        robot1 = next((mb for mb in members if mb.name == "robot-1"), None)
+        data = layout_bytes(self.keys, self.sc, robot1.telemetry_schema if robot1 else None)
+        self.writer.add_attachment("layout.json", "application/json", data)
+        layout_path(self.path).write_bytes(data)
+        self._layout_done = True
 
     def handle(self, key: str, kind: type, data: bytes, msg: msgspec.Struct,
                publish_time_ns: int | None = None) -> None:
@@ -62,6 +73,8 @@ class McapObserver:
             self._t_ns = max(self._t_ns, time_ns(t))  # the log time never runs backwards (Stats have no time)
         if kind is m.Start:
             self.schemas.start(msg)
+            if not self._layout_done:
+                self._layout(msg.members)
         self.writer.add(key, kind, data, self._t_ns, publish_time_ns, schema=self.schemas.of(key, kind))
         if self.views is not None:
             self._views(self.views.feed(msg))
@@ -81,6 +94,8 @@ class McapObserver:
     def finish(self, reason: str = "", ok: bool = True) -> None:
         if self.views is not None:
             self._views(self.views.finish())
+        if not self._layout_done:  # the run never started: the template's layout
+            self._layout(())
         self.writer.finish()
 
     def abandon(self) -> None:

@@ -1,193 +1,156 @@
-"""Foxglove views of a run, made from its own messages: pure (messages in, view JSON bytes out; no bus, no file).
+"""Foxglove views of a run, made from its own messages: pure (messages in, `View`s out; no bus, no file).
 
-What a recording (or the live server) shows in Foxglove's 3D panel, like the paper's Fig. 6:
+What a recording (or the live server) shows in Foxglove, like the paper's Figs. 5 and 6:
 
-- `/view/field`  `foxglove.Grid`, the concentration c (float32 field "c"), one per FieldSnapshot (0.25 s simulated);
-- `/view/front`  `foxglove.SceneUpdate`, the c = c0 contour of that snapshot and the sources, at the same rate;
-- `/view/robots` `foxglove.SceneUpdate`, every `robots_every` steps: boundary robots (first and last id of the chain)
-  as red spheres, followers as blue cubes turned to their heading, each robot's estimate x_hat as a small yellow
-  sphere, and the chain as a white line through the robots in chain order (the paper's Fig. 1);
-- `/view/tf`     `foxglove.FrameTransform` map -> world (identity), so the 3D panel has a frame;
-- `<prefix>/analysis/errors` `plume.Errors` every step: the paper's two indices, for the Plot panel.
+- `/view/field`  `foxglove.Grid` (protobuf), the concentration c as uint8 field "c" (square-root scale, see
+  `recordings.views_scene`), one per FieldSnapshot (0.25 s simulated);
+- `/view/front`  `foxglove.SceneUpdate` (protobuf), the c = c0 contour of that snapshot and the sources;
+- `/view/flow`   `foxglove.SceneUpdate` (protobuf), the flow as arrows, one per FlowSnapshot (once for a steady flow);
+- `/view/speed`  `foxglove.Grid` (protobuf), the flow speed |v| as uint8 field "speed", with each FlowSnapshot;
+- `/view/robots` `foxglove.SceneUpdate` (protobuf), every `ROBOTS_PERIOD_S`: one entity ``robot-<id>`` per robot
+  (boundary robots red spheres, followers blue cubes turned to their heading, its estimate x_hat a small yellow
+  sphere, its path of the last `TRAIL_S` seconds from the ground truth) with its role, controller, concentration
+  and every telemetry field as metadata; an entity ``chain``, the line through the robots in chain order (the
+  paper's Fig. 1). A robot that leaves (a Topology, or absent from Truth) has its entity deleted;
+- `/view/log`    `foxglove.Log` (JSON, Foxglove's published schema), every Diagnostic at its simulation time
+  (name: its source) and the run's Stop, for the Log panel;
+- `/view/tf`     `foxglove.FrameTransform` (protobuf) map -> world (identity), so the 3D panel has a frame;
+- `<prefix>/analysis/errors` `plume.Errors` (JSON) every step: the paper's two indices, for the Plot panel.
 
-Every view's `timestamp` is the simulation time of the message it comes from; so is its log time (Foxglove places
-3D messages by `timestamp`). The schemas stored with the channels are Foxglove's published JSON Schemas (those in
-shared/foxglove-schemas, MIT) rebuilt here without their descriptions, so a recorder installed without that folder
-still writes them; a test checks they are the published ones.
+Every view's `timestamp` is the simulation time of the message it comes from, and so is its log time (Foxglove
+places 3D messages by `timestamp`). Protobuf views carry foxglove-sdk's own schemas (FileDescriptorSets).
+Together the views add about 0.78 MB to the 14.2 MB of a 30-robot 12 s paper-multi recording (robots 0.32 MB,
+field 0.25 MB, front 0.1 MB, the rest 0.05 MB); the rates and quantisations below are chosen for that.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any
 
 import msgspec
 import numpy as np
 
 from recordings import metrics
+from recordings import views_scene as vs
 from recordings.front import front_curves
 from recordings.mcap_io import View, time_ns
 from schemas import messages as m
 from schemas.keys import Keys
-from schemas.wire import schema_bytes
 from schemas.scenario import Scenario
+from schemas.wire import schema_bytes
 
-FRAME, PARENT_FRAME = "world", "map"
+FRAME = vs.FRAME
 FIELD_TOPIC, FRONT_TOPIC, ROBOTS_TOPIC, TF_TOPIC = "/view/field", "/view/front", "/view/robots", "/view/tf"
-ROBOTS_PERIOD_S = 0.05  # scene of the robots at 20 Hz simulated: smooth to watch, a fifth of a per-step scene's bytes
-NS = 1_000_000_000
+FLOW_TOPIC, SPEED_TOPIC, LOG_TOPIC = "/view/flow", "/view/speed", "/view/log"
+ROBOTS_PERIOD_S = 0.1  # the robots' scene at 10 Hz simulated: at 20 Hz it alone would take 0.6 MB of a 30-robot run
+TRAIL_S, TRAIL_DT = 1.0, 0.2  # each robot's path: its last second, a point every 0.2 s (a chord of 0.6 m at 3 m/s
+# strays about 1 cm from a front of 3 m radius), half the bytes of a point every 0.1 s
+PROTOBUF = "protobuf"
 
-
-# --- Foxglove's JSON Schemas (https://github.com/foxglove/foxglove-sdk, schemas/jsonschema), without descriptions ---
-
-_N, _S, _B = {"type": "number"}, {"type": "string"}, {"type": "boolean"}
-_U = {"type": "integer", "minimum": 0}
-_NSEC = {"type": "integer", "minimum": 0, "maximum": NS - 1}
-
-
-def _obj(title: str, props: dict[str, Any]) -> dict[str, Any]:
-    return {"title": title, "type": "object", "properties": props, "required": list(props)}
-
-
-def _arr(items: dict[str, Any]) -> dict[str, Any]:
-    return {"type": "array", "items": items}
-
-
-def _enum(title: str, *names: str) -> dict[str, Any]:
-    return {"title": title, "oneOf": [{"title": n, "const": i} for i, n in enumerate(names)]}
-
-
-def _vec(title: str, axes: str) -> dict[str, Any]:
-    return _obj(title, dict.fromkeys(axes, _N))
-
-
-_TIME = {"type": "object", "title": "time", "properties": {"sec": _U, "nsec": _NSEC}}
-_DURATION = {"type": "object", "title": "duration", "properties": {"sec": {"type": "integer"}, "nsec": _NSEC}}
-_V3, _P3, _Q = _vec("foxglove.Vector3", "xyz"), _vec("foxglove.Point3", "xyz"), _vec("foxglove.Quaternion", "xyzw")
-_COLOR = _vec("foxglove.Color", "rgba")
-_POSE = _obj("foxglove.Pose", {"position": _V3, "orientation": _Q})
-_B64 = {"type": "string", "contentEncoding": "base64"}
-_SHAPE = {"pose": _POSE, "size": _V3, "color": _COLOR}
-_PRIMITIVES = {
-    "arrows": _obj("foxglove.ArrowPrimitive", {"pose": _POSE, "shaft_length": _N, "shaft_diameter": _N,
-                                               "head_length": _N, "head_diameter": _N, "color": _COLOR}),
-    "cubes": _obj("foxglove.CubePrimitive", _SHAPE),
-    "spheres": _obj("foxglove.SpherePrimitive", _SHAPE),
-    "cylinders": _obj("foxglove.CylinderPrimitive", {"pose": _POSE, "size": _V3, "bottom_scale": _N,
-                                                     "top_scale": _N, "color": _COLOR}),
-    "lines": _obj("foxglove.LinePrimitive", {
-        "type": _enum("foxglove.LineType", "LINE_STRIP", "LINE_LOOP", "LINE_LIST"), "pose": _POSE,
-        "thickness": _N, "scale_invariant": _B, "points": _arr(_P3), "color": _COLOR, "colors": _arr(_COLOR),
-        "indices": _arr(_U)}),
-    "triangles": _obj("foxglove.TriangleListPrimitive", {"pose": _POSE, "points": _arr(_P3), "color": _COLOR,
-                                                         "colors": _arr(_COLOR), "indices": _arr(_U)}),
-    "texts": _obj("foxglove.TextPrimitive", {"pose": _POSE, "billboard": _B, "font_size": _N,
-                                             "scale_invariant": _B, "color": _COLOR, "text": _S}),
-    "models": _obj("foxglove.ModelPrimitive", {"pose": _POSE, "scale": _V3, "color": _COLOR, "override_color": _B,
-                                               "url": _S, "media_type": _S, "data": _B64}),
-}
-_ENTITY = _obj("foxglove.SceneEntity", {
-    "timestamp": _TIME, "frame_id": _S, "id": _S, "lifetime": _DURATION, "frame_locked": _B,
-    "metadata": _arr(_obj("foxglove.KeyValuePair", {"key": _S, "value": _S})),
-    **{k: _arr(v) for k, v in _PRIMITIVES.items()}})
-_NUMERIC = _enum("foxglove.NumericType", "UNKNOWN", "UINT8", "INT8", "UINT16", "INT16", "UINT32", "INT32",
-                 "FLOAT32", "FLOAT64")
-SCHEMAS: dict[str, dict[str, Any]] = {
-    "foxglove.Grid": _obj("foxglove.Grid", {
-        "timestamp": _TIME, "frame_id": _S, "pose": _POSE, "column_count": _U,
-        "cell_size": _vec("foxglove.Vector2", "xy"), "row_stride": _U, "cell_stride": _U,
-        "fields": _arr(_obj("foxglove.PackedElementField", {"name": _S, "offset": _U, "type": _NUMERIC})),
-        "data": _B64}),
-    "foxglove.SceneUpdate": _obj("foxglove.SceneUpdate", {
-        "deletions": _arr(_obj("foxglove.SceneEntityDeletion", {
-            "timestamp": _TIME, "type": _enum("foxglove.SceneEntityDeletionType", "MATCHING_ID", "ALL"), "id": _S})),
-        "entities": _arr(_ENTITY)}),
-    "foxglove.FrameTransform": _obj("foxglove.FrameTransform", {
-        "timestamp": _TIME, "parent_frame_id": _S, "child_frame_id": _S, "translation": _V3, "rotation": _Q}),
-}
-for _name, _s in SCHEMAS.items():
-    _s["$comment"] = "Foxglove's published JSON Schema (foxglove-sdk, MIT) without its descriptions"
-SCHEMA_BYTES = {name: msgspec.json.encode(s) for name, s in SCHEMAS.items()}
-FLOAT32 = 7  # foxglove.NumericType
-
-# --- the messages ---
-
-_Q0 = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
-_POSE0 = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": _Q0}
-RED, BLUE = {"r": 0.9, "g": 0.1, "b": 0.1, "a": 1.0}, {"r": 0.15, "g": 0.35, "b": 1.0, "a": 1.0}
-YELLOW, WHITE = {"r": 1.0, "g": 0.9, "b": 0.1, "a": 1.0}, {"r": 1.0, "g": 1.0, "b": 1.0, "a": 0.8}
-MAGENTA = {"r": 1.0, "g": 0.2, "b": 1.0, "a": 1.0}
-Z_FRONT, Z_CHAIN, Z_ROBOTS = 0.02, 0.04, 0.1  # above the grid (z = 0), so nothing hides behind the field
+# Foxglove's published JSON Schema of foxglove.Log (foxglove-sdk, schemas/jsonschema, MIT) without its
+# descriptions, so a recorder installed without a copy of Foxglove's schemas still writes it; a test checks it
+_TIME = {"type": "object", "title": "time", "properties": {
+    "sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}}}
+LOG_LEVELS = ("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL")
+LOG_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.Log", "type": "object",
+    "$comment": "Foxglove's published JSON Schema (foxglove-sdk, MIT) without its descriptions", "properties": {
+        "timestamp": _TIME,
+        "level": {"title": "foxglove.LogLevel", "oneOf": [{"title": n, "const": i} for i, n in enumerate(LOG_LEVELS)]},
+        "message": {"type": "string"}, "name": {"type": "string"}, "file": {"type": "string"},
+        "line": {"type": "integer", "minimum": 0}},
+    "required": ["timestamp", "level", "message", "name", "file", "line"]}
+LOG_SCHEMA_BYTES = msgspec.json.encode(LOG_SCHEMA)
+LEVEL = {"info": 2, "warning": 3, "error": 4}  # Diagnostic.level -> foxglove.LogLevel
 
 
 def stamp(t_ns: int) -> dict[str, int]:
-    """Foxglove `time` of a log time in nanoseconds."""
-    return {"sec": t_ns // NS, "nsec": t_ns % NS}
+    """Foxglove `time` (JSON) of a log time in nanoseconds."""
+    return {"sec": t_ns // vs.NS, "nsec": t_ns % vs.NS}
 
 
-def _pose(p: tuple[float, float] | list[float], z: float, yaw: float | None = None) -> dict[str, Any]:
-    q = _Q0 if yaw is None else {"x": 0.0, "y": 0.0, "z": round(math.sin(yaw / 2), 5), "w": round(math.cos(yaw / 2), 5)}
-    return {"position": {"x": round(p[0], 4), "y": round(p[1], 4), "z": z}, "orientation": q}
+def text(v: Any) -> str:
+    """A telemetry value as a metadata string: numbers to 4 significant digits (enough to read, few bytes)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:.4g}" if math.isfinite(v) else repr(v)
+    return v if isinstance(v, str) else msgspec.json.encode(v).decode()
 
 
-def _shape(p: tuple[float, float] | list[float], z: float, size: float, color: dict, yaw: float | None = None) -> dict:
-    return {"pose": _pose(p, z, yaw), "size": {"x": size, "y": size, "z": size}, "color": color}
+def flatten(d: dict[str, Any], at: str = "") -> dict[str, str]:
+    """Nested telemetry as dotted keys: ``{"x_hat": {"x": 1.0}}`` -> ``{"x_hat.x": "1"}``."""
+    out: dict[str, str] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{at}{k}."))
+        else:
+            out[f"{at}{k}"] = text(v)
+    return out
 
 
-def _line(points: np.ndarray | list, z: float, thickness: float, color: dict, loop: bool = False) -> dict[str, Any]:
-    pts = [{"x": round(float(x), 4), "y": round(float(y), 4), "z": z} for x, y in points]
-    return {"type": 1 if loop else 0, "pose": _POSE0, "thickness": thickness, "scale_invariant": False,
-            "points": pts, "color": color, "colors": [], "indices": []}
+def role(n: int, k: int) -> str:
+    """The role of the k-th robot of a chain of n (Assumption 2)."""
+    return "single" if n == 1 else "first" if k == 0 else "last" if k == n - 1 else "follower"
 
 
-def entity(id_: str, ts: dict[str, int], frame: str = FRAME, metadata: dict[str, str] | None = None,
-           **primitives: list[dict]) -> dict[str, Any]:
-    """A SceneEntity with every list the schema requires (lifetime 0: it stays until replaced by its id)."""
-    e: dict[str, Any] = {"timestamp": ts, "frame_id": frame, "id": id_, "lifetime": {"sec": 0, "nsec": 0},
-                         "frame_locked": False,
-                         "metadata": [{"key": k, "value": v} for k, v in (metadata or {}).items()]}
-    e.update({k: primitives.get(k, []) for k in _PRIMITIVES})
-    return e
+def _xy(d: Any) -> tuple[float, float] | None:
+    if isinstance(d, dict) and all(isinstance(d.get(a), int | float) and not isinstance(d.get(a), bool) for a in "xy"):
+        return float(d["x"]), float(d["y"])
+    return None
 
 
 class ViewBuilder:
     """Fed every message of a run in recording order; returns the views each one completes.
 
-    The robots' scene of step k waits for the Commands of step k (their x_hat) and goes out when the last one
+    The robots' scene of step k waits for the Commands of step k (their telemetry) and goes out when the last one
     arrives, or at the next Truth with whatever came (a robot that died), or at `finish()`.
     """
 
     def __init__(self, keys: Keys | None = None, *, c0: float | None = None,
                  sources: tuple[tuple[float, float], ...] | list = (), robots_every: int = 5,
-                 robot_size: float = 0.35, source_radius: float = 0.25) -> None:
+                 robot_size: float = 0.35, source_radius: float = 0.25, c_max: float = 1.0,
+                 trail_steps: int = 100, trail_every: int = 10) -> None:
         self.keys = keys or Keys()
         self.c0, self.sources, self.robots_every = c0, [tuple(s) for s in sources], max(1, robots_every)
-        self.robot_size, self.source_radius = robot_size, source_radius
+        self.robot_size, self.source_radius, self.c_max = robot_size, source_radius, c_max
+        self.trail_steps, self.trail_every = max(1, trail_steps), max(1, trail_every)
         self._pending: m.Truth | None = None   # the Truth whose scene waits for its step's commands
         self._waiting: set[int] = set()        # robots whose command of that step has not come yet
-        self._x_hat: dict[int, tuple[float, float]] = {}  # latest estimate of each robot
+        self._telemetry: dict[int, dict[str, Any]] = {}  # latest telemetry of each robot
+        self._controller: dict[int, str] = {}
+        self._path: dict[int, deque[tuple[int, float, float]]] = {}  # (step, x, y) of the last trail_steps steps
+        self._shown: set[int] = set()          # robots with an entity in the viewer
+        self._gone: set[int] = set()           # robots a Topology removed
         self._last: m.Truth | None = None
-        self._shown = -1  # step of the last robots' scene
+        self._shown_step = -1  # step of the last robots' scene
         self._tf_sent = False
         self._errors_schema = schema_bytes(m.Errors)
 
     @classmethod
     def for_scenario(cls, sc: Scenario, keys: Keys | None = None) -> ViewBuilder:
-        """Sizes from the domain, c0 and the sources from the scenario, the robots' scene every 0.05 s simulated."""
+        """Sizes from the domain, c0, the sources and the field's scale from the scenario, the robots' scene every
+        `ROBOTS_PERIOD_S` simulated with a `TRAIL_S` trail."""
         extent = max(sc.domain.x[1] - sc.domain.x[0], sc.domain.y[1] - sc.domain.y[0])
+        dt = sc.clock.dt
         return cls(keys, c0=sc.robots.control.c0, sources=sc.plume.sources,
-                   robots_every=max(1, round(ROBOTS_PERIOD_S / sc.clock.dt)), robot_size=round(extent / 80, 3),
-                   source_radius=sc.plume.source_radius)
+                   robots_every=max(1, round(ROBOTS_PERIOD_S / dt)), robot_size=round(extent / 80, 3),
+                   source_radius=sc.plume.source_radius, c_max=sc.plume.source_c,
+                   trail_steps=math.ceil(TRAIL_S / dt - 1e-9), trail_every=max(1, round(TRAIL_DT / dt)))
 
     def channels(self) -> list[tuple[str, str, bytes, str, str]]:
         """(topic, schema name, schema, schema encoding, message encoding) of every channel this builder writes
         (the live server advertises them)."""
-        js = ("jsonschema", "json")
-        return [(FIELD_TOPIC, "foxglove.Grid", SCHEMA_BYTES["foxglove.Grid"], *js),
-                (FRONT_TOPIC, "foxglove.SceneUpdate", SCHEMA_BYTES["foxglove.SceneUpdate"], *js),
-                (ROBOTS_TOPIC, "foxglove.SceneUpdate", SCHEMA_BYTES["foxglove.SceneUpdate"], *js),
-                (TF_TOPIC, "foxglove.FrameTransform", SCHEMA_BYTES["foxglove.FrameTransform"], *js),
-                (self.keys("errors"), m.schema_name(m.Errors), self._errors_schema, *js)]
+        pb = [(FIELD_TOPIC, vs.Grid), (SPEED_TOPIC, vs.Grid), (FRONT_TOPIC, vs.SceneUpdate),
+              (FLOW_TOPIC, vs.SceneUpdate), (ROBOTS_TOPIC, vs.SceneUpdate), (TF_TOPIC, vs.FrameTransform)]
+        out = []
+        for topic, kind in pb:
+            s = kind.get_schema()
+            out.append((topic, s.name, s.data, s.encoding, PROTOBUF))
+        return [*out, (LOG_TOPIC, "foxglove.Log", LOG_SCHEMA_BYTES, "jsonschema", "json"),
+                (self.keys("errors"), m.schema_name(m.Errors), self._errors_schema, "jsonschema", "json")]
 
     def topics(self) -> set[str]:
         """Topics written by the views, not published on the bus (a count of bus traffic leaves them out)."""
@@ -201,21 +164,36 @@ class ViewBuilder:
                 out.append(self._tf(msg.t))
             out += self._on_truth(msg)
         elif isinstance(msg, m.Command):
-            est = msg.telemetry.get("x_hat")
-            if isinstance(est, dict) and isinstance(est.get("x"), float | int) and isinstance(est.get("y"), float | int):
-                self._x_hat[msg.id] = (float(est["x"]), float(est["y"]))
+            if isinstance(msg.telemetry, dict):
+                self._telemetry[msg.id] = msg.telemetry
             if self._pending is not None and msg.step == self._pending.step:
                 self._waiting.discard(msg.id)
                 if not self._waiting:
                     out += self._emit_pending()
         elif isinstance(msg, m.FieldSnapshot):
-            out += [self._grid(msg), self._tf(msg.t), self._front(msg)]
+            t_ns = time_ns(msg.t)
+            out += [self._pb(FIELD_TOPIC, vs.field_grid(t_ns, msg, self.c_max), t_ns), self._tf(msg.t),
+                    self._front(msg)]
+        elif isinstance(msg, m.FlowSnapshot):
+            t_ns = time_ns(msg.t)
+            out += [self._pb(SPEED_TOPIC, vs.speed_grid(t_ns, msg), t_ns),
+                    self._pb(FLOW_TOPIC, vs.flow_scene(t_ns, msg), t_ns)]
+        elif isinstance(msg, m.Start):
+            self._controller = {int(mb.name[6:]): mb.controller for mb in msg.members
+                                if mb.name.startswith("robot-") and mb.name[6:].isdigit()}
+        elif isinstance(msg, m.Topology):
+            out += self._on_topology(msg)
+        elif isinstance(msg, m.Diagnostic):
+            out.append(self._log(msg.t, LEVEL.get(msg.level, 0), msg.source,
+                                 f"{msg.event}: {msg.detail}" if msg.detail else msg.event))
+        elif isinstance(msg, m.Stop):
+            out.append(self._log(msg.t, 2 if msg.ok else 4, "stop", f"run stopped at step {msg.step}: {msg.reason}"))
         return out
 
     def finish(self) -> list[View]:
         """At the end of the run: the scene still waiting, and the last step's if it was not shown."""
         out = self._emit_pending()
-        if self._last is not None and self._last.step != self._shown:
+        if self._last is not None and self._last.step != self._shown_step:
             out.append(self._robots(self._last))
         return out
 
@@ -223,71 +201,91 @@ class ViewBuilder:
         tr, self._pending = self._pending, None
         return [] if tr is None else [self._robots(tr)]
 
-    def _view(self, topic: str, schema_name: str, t: float, body: dict[str, Any] | bytes) -> View:
-        data = body if isinstance(body, bytes) else msgspec.json.encode(body)
-        schema = self._errors_schema if schema_name == m.schema_name(m.Errors) else SCHEMA_BYTES[schema_name]
-        return View(topic, schema_name, schema, data, max(0, time_ns(t)))
+    @staticmethod
+    def _pb(topic: str, msg: Any, t_ns: int) -> View:
+        s = type(msg).get_schema()
+        return View(topic, s.name, s.data, msg.encode(), t_ns, s.encoding, PROTOBUF)
+
+    def _log(self, t: float, level: int, name: str, message: str) -> View:
+        t_ns = time_ns(t)
+        body = {"timestamp": stamp(t_ns), "level": level, "message": message, "name": name, "file": "", "line": 0}
+        return View(LOG_TOPIC, "foxglove.Log", LOG_SCHEMA_BYTES, msgspec.json.encode(body), t_ns)
 
     def _on_truth(self, tr: m.Truth) -> list[View]:
         out = self._emit_pending()
         self._last, self.c0 = tr, tr.c0
+        for i, p in zip(tr.ids, tr.x, strict=True):
+            path = self._path.setdefault(i, deque(maxlen=self.trail_steps + 1))
+            if path and path[-1][0] >= tr.step:  # a repeated step (a replay): keep one point per step
+                path.clear()
+            path.append((tr.step, p.x, p.y))
         if not tr.ids:
             return out
         n = len(tr.ids)
-        xy = [(p.x, p.y) for p in tr.x]
-        form = metrics.formation_error(np.asarray(xy, dtype=float).reshape(n, 2))
+        form = metrics.formation_error(np.asarray([(p.x, p.y) for p in tr.x], dtype=float).reshape(n, 2))
         err = m.Errors(step=tr.step, t=tr.t, tracking=float(metrics.tracking_error(np.asarray(tr.c), tr.c0)),
                        formation=msgspec.UNSET if form is None else float(form))
-        out.append(self._view(self.keys("errors"), m.schema_name(m.Errors), tr.t, m.encode(err)))
+        out.append(View(self.keys("errors"), m.schema_name(m.Errors), self._errors_schema, m.encode(err),
+                        time_ns(tr.t)))
         if tr.step % self.robots_every == 0:
-            self._pending, self._waiting = tr, set(tr.ids)
+            self._pending, self._waiting = tr, set(tr.ids) - self._gone
         return out
 
-    def _robots(self, tr: m.Truth) -> View:
-        """Fig. 1/6 of the paper: boundary robots red, followers blue (turned to their heading), x_hat yellow."""
-        self._shown = tr.step
-        ts, s, n = stamp(max(0, time_ns(tr.t))), self.robot_size, len(tr.ids)
-        x = [(p.x, p.y) for p in tr.x]
-        ends = [0, n - 1] if n > 1 else [0]
-        robots = entity("robots", ts, metadata={"step": str(tr.step), "ids": " ".join(map(str, tr.ids))},
-                        spheres=[_shape(x[i], Z_ROBOTS, s, RED) for i in ends],
-                        cubes=[_shape(x[i], Z_ROBOTS, s, BLUE, tr.theta[i]) for i in range(1, n - 1)])
-        est = entity("estimates", ts, spheres=[_shape(self._x_hat[i], Z_ROBOTS, s / 3, YELLOW)
-                                               for i in tr.ids if i in self._x_hat])
-        chain = entity("chain", ts, lines=[_line(x, Z_CHAIN, s / 6, WHITE)] if n > 1 else [])
-        return self._view(ROBOTS_TOPIC, "foxglove.SceneUpdate", tr.t,
-                          {"deletions": [], "entities": [robots, est, chain]})
+    def _on_topology(self, top: m.Topology) -> list[View]:
+        """Robots the chain lost: their entities go now (the next scene draws the new chain)."""
+        lost = set(top.lost) | (self._shown - set(top.ids))
+        self._gone |= lost
+        self._waiting -= lost
+        now = sorted(lost & self._shown)
+        self._shown -= lost
+        if not now:
+            return []
+        t_ns = time_ns(top.t)
+        out = [self._pb(ROBOTS_TOPIC, vs.SceneUpdate(deletions=vs.deletions(t_ns, now)), t_ns)]
+        if self._pending is not None and not self._waiting:
+            out += self._emit_pending()
+        return out
 
-    def _grid(self, f: m.FieldSnapshot) -> View:
-        return self._view(FIELD_TOPIC, "foxglove.Grid", f.t, {
-            "timestamp": stamp(max(0, time_ns(f.t))), "frame_id": FRAME,
-            "pose": {"position": {"x": f.x0, "y": f.y0, "z": 0.0}, "orientation": _Q0},  # corner of cell (0, 0)
-            "column_count": f.nx, "cell_size": {"x": f.hx, "y": f.hy}, "row_stride": 4 * f.nx, "cell_stride": 4,
-            "fields": [{"name": "c", "offset": 0, "type": FLOAT32}], "data": f.c})  # bytes: base64 in JSON
+    def _trail(self, rid: int, step: int) -> list[tuple[float, float]]:
+        """Robot `rid`'s path up to `step`: a point every `trail_every` steps back from `step` over the last
+        `trail_steps`, and the oldest point of that window (where the robot started, early in a run)."""
+        path = [p for p in self._path.get(rid, ()) if step - self.trail_steps <= p[0] <= step]
+        return [(x, y) for n, (s, x, y) in enumerate(path) if n == 0 or (step - s) % self.trail_every == 0]
+
+    def _robots(self, tr: m.Truth) -> View:
+        """Fig. 1/6 of the paper: one entity per robot, the chain, the deletion of robots that left."""
+        self._shown_step = tr.step
+        t_ns, size = time_ns(tr.t), self.robot_size
+        keep = [k for k, i in enumerate(tr.ids) if i not in self._gone]
+        ids, n = [tr.ids[k] for k in keep], len(keep)
+        robots = []
+        for r, k in enumerate(keep):
+            i, tel = tr.ids[k], self._telemetry.get(tr.ids[k], {})
+            meta = {"role": role(n, r), "controller": self._controller.get(i, ""), "c": text(tr.c[k]),
+                    **flatten(tel)}
+            robots.append(vs.robot_entity(i, t_ns, (tr.x[k].x, tr.x[k].y), tr.theta[k], meta["role"], size, meta,
+                                          self._trail(i, tr.step), _xy(tel.get("x_hat"))))
+        gone = sorted(self._shown - set(ids))
+        self._shown = set(ids)
+        scene = vs.robots_scene(t_ns, robots, [(tr.x[k].x, tr.x[k].y) for k in keep], size, gone,
+                                {"step": str(tr.step), "ids": " ".join(map(str, ids))})
+        return self._pb(ROBOTS_TOPIC, scene, t_ns)
 
     def _front(self, f: m.FieldSnapshot) -> View:
         """The c = c0 contour of the snapshot (contourpy, on the cell centres) and the sources."""
-        ts = stamp(max(0, time_ns(f.t)))
-        lines = []
+        curves = []
         if self.c0 is not None:
             c = m.unpack_grid(f.c, f.ny, f.nx)
-            for cv in front_curves(c, (f.x0, f.y0, f.hx, f.hy), self.c0):
-                pts = cv.points[:-1] if cv.closed else cv.points
-                lines.append(_line(pts, Z_FRONT, self.robot_size / 4, MAGENTA, loop=cv.closed))
-        d = 2 * self.source_radius
-        src = entity("sources", ts, spheres=[_shape(p, Z_FRONT, d, WHITE) for p in self.sources],
-                     texts=[{"pose": _pose((p[0] + d, p[1] + d), Z_ROBOTS), "billboard": True, "font_size": 14.0,
-                             "scale_invariant": True, "color": WHITE, "text": f"S{k}"}
-                            for k, p in enumerate(self.sources, 1)])
-        front = entity("front", ts, metadata={"c0": repr(self.c0)}, lines=lines)
-        return self._view(FRONT_TOPIC, "foxglove.SceneUpdate", f.t, {"deletions": [], "entities": [front, src]})
+            curves = [(cv.points[:-1] if cv.closed else cv.points, cv.closed)
+                      for cv in front_curves(c, (f.x0, f.y0, f.hx, f.hy), self.c0)]
+        t_ns = time_ns(f.t)
+        return self._pb(FRONT_TOPIC, vs.front_scene(t_ns, curves, self.c0, self.sources, self.source_radius,
+                                                    self.robot_size), t_ns)
 
     def _tf(self, t: float) -> View:
         self._tf_sent = True
-        return self._view(TF_TOPIC, "foxglove.FrameTransform", t, {
-            "timestamp": stamp(max(0, time_ns(t))), "parent_frame_id": PARENT_FRAME, "child_frame_id": FRAME,
-            "translation": {"x": 0.0, "y": 0.0, "z": 0.0}, "rotation": _Q0})
+        return self._pb(TF_TOPIC, vs.frame_transform(time_ns(t)), time_ns(t))
 
 
-__all__ = ["FIELD_TOPIC", "FRAME", "FRONT_TOPIC", "ROBOTS_TOPIC", "SCHEMAS", "SCHEMA_BYTES", "TF_TOPIC", "View",
-           "ViewBuilder", "entity", "stamp"]
+__all__ = ["FIELD_TOPIC", "FLOW_TOPIC", "FRAME", "FRONT_TOPIC", "LOG_SCHEMA", "LOG_TOPIC", "ROBOTS_TOPIC",
+           "SPEED_TOPIC", "TF_TOPIC", "View", "ViewBuilder", "flatten", "role", "stamp"]

@@ -64,6 +64,9 @@ def test_readme_controller_runs_in_plume_sim_and_plume_up_alike(tmp_path):
     robots = [mb for mb in start.members if mb.name.startswith("robot-")]
     assert {mb.payload_kind for mb in robots} == {"Position"}
     assert robots[0].telemetry_schema["properties"]["error"] == {"type": "number"}
+    layout = json.loads((tmp_path / "up.layout.json").read_text())  # robot 1's plot shows its own telemetry
+    paths = [p["value"] for p in layout["configById"]["Plot!plumerobot1"]["paths"]]
+    assert paths == ["plume/env/in/cmd/1.telemetry.error", "plume/env/in/cmd/1.telemetry.speed"]
 
 
 BAD = '''
