@@ -108,13 +108,23 @@ def subset_problems(schema: dict[str, Any], where: str = "") -> list[str]:
     return [*out, f"{at}: no type"]
 
 
+def _file(kind: type) -> bytes:
+    s = json_schema(kind)
+    s["x-protocol"] = m.PROTOCOL
+    return (json.dumps(s, indent=2) + "\n").encode()
+
+
 def wire_files() -> dict[str, bytes]:
-    """File name -> contents of every committed wire schema (what `python -m schemas.wire` writes)."""
-    out = {}
-    for kind in m.ALL:
-        s = json_schema(kind)
-        s["x-protocol"] = m.PROTOCOL
-        out[f"{title(kind)}.json"] = (json.dumps(s, indent=2) + "\n").encode()
+    """File name -> contents of every committed wire schema (what `python -m schemas.wire` writes): every message,
+    and in `controllers/` the payload and telemetry of each built-in controller (what a robot written elsewhere
+    sends its neighbours to be understood by them)."""
+    from services.agent.controller import BUILTIN, load  # noqa: PLC0415  (a generator: the one use of services)
+
+    out = {f"{title(kind)}.json": _file(kind) for kind in m.ALL}
+    for name in BUILTIN:
+        spec = load(name)
+        for kind in (spec.payload, spec.telemetry):
+            out[f"controllers/{title(kind)}.json"] = _file(kind)
     return out
 
 
@@ -123,13 +133,14 @@ def main(argv: list[str] | None = None) -> int:
     check = "--check" in (argv if argv is not None else sys.argv[1:])
     want = wire_files()
     stale = [n for n, data in want.items() if not (WIRE_DIR / n).exists() or (WIRE_DIR / n).read_bytes() != data]
-    extra = sorted(p.name for p in WIRE_DIR.glob("*.json") if p.name not in want) if WIRE_DIR.exists() else []
+    have = [str(p.relative_to(WIRE_DIR)) for p in WIRE_DIR.rglob("*.json")] if WIRE_DIR.exists() else []
+    extra = sorted(n for n in have if n not in want)
     if check:
         for n in stale + extra:
             print(f"schemas/wire/{n} is out of date (python -m schemas.wire)", file=sys.stderr)
         return 1 if stale or extra else 0
-    WIRE_DIR.mkdir(exist_ok=True)
     for n in stale:
+        (WIRE_DIR / n).parent.mkdir(parents=True, exist_ok=True)
         (WIRE_DIR / n).write_bytes(want[n])
     for n in extra:
         (WIRE_DIR / n).unlink()

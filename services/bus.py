@@ -270,17 +270,20 @@ class Node:
 
         self._keep.append(self.session.liveliness().declare_subscriber(key, cb, history=True))
 
-    def serve(self, key: str, reply: Callable[[bytes], bytes]) -> None:
-        """Answer queries on `key` with reply(query payload)."""
+    def serve(self, key: str, reply: Callable[[bytes], bytes], schema: str | None = None) -> None:
+        """Answer queries on `key` with reply(query payload), labelled JSON of `schema`."""
+        enc = encoding(schema) if schema else zenoh.Encoding.APPLICATION_JSON
 
         def cb(q: zenoh.Query) -> None:
             payload = q.payload.to_bytes() if q.payload is not None else b""
-            q.reply(key, reply(payload))
+            q.reply(key, reply(payload), encoding=enc)
 
         self._keep.append(self.session.declare_queryable(key, cb))
 
-    def query(self, key: str, timeout: float, payload: bytes | None = None) -> bytes | None:
-        for r in self.session.get(key, payload=payload, timeout=timeout):
+    def query(self, key: str, timeout: float, payload: bytes | None = None, schema: str | None = None) -> bytes | None:
+        """The first answer's payload to a query on `key` (None when none comes within `timeout` seconds)."""
+        enc = encoding(schema) if schema and payload is not None else None
+        for r in self.session.get(key, payload=payload, encoding=enc, timeout=timeout):
             if r.ok is not None:
                 return r.ok.payload.to_bytes()
         return None

@@ -144,7 +144,7 @@ def join(node: Node, keys: Keys, hello: m.Hello, wait: float) -> m.Welcome:
     while True:
         if node.pending_event() in ENDINGS:
             raise UsageError(f"{ENDINGS[node.pending_event()]} before the run started")
-        data = node.query(keys("join"), timeout=2.0, payload=payload)
+        data = node.query(keys("join"), timeout=2.0, payload=payload, schema=m.schema_name(m.Hello))
         if data is not None:
             try:
                 w = m.decoder(m.Welcome).decode(data)

@@ -57,28 +57,37 @@ def participants(keys: Keys, ids: list[int], recorder: bool = True) -> set[str]:
 
 
 class Admission:
-    """The `join` queryable: checks each Hello's protocol, remembers what each participant runs."""
+    """The `join` queryable: checks each Hello (the protocol, a name of this run, not one already running) and
+    remembers what each participant runs."""
 
     def __init__(self, sc: Scenario, rep: Reporter) -> None:
         self.rep = rep
         self.scenario = msgspec.to_builtins(sc)
+        self.names = {"env", "recorder", *(f"robot-{i}" for i in range(1, sc.robots.count + 1))}
         self.members: dict[str, m.Member] = {}
+        self.running: set[str] = set()  # names whose liveliness token is up (the clock keeps it)
+
+    def _refuse(self, why: str) -> bytes:
+        self.rep.log.warning("refused a participant: %s", why)
+        return m.encode(m.Welcome(protocol=m.PROTOCOL, accepted=False, reason=why))
 
     def reply(self, data: bytes) -> bytes:
         if not data:  # a ping (a participant flushing its last messages)
             return m.encode(m.Welcome(protocol=m.PROTOCOL, accepted=True))
         try:
             hello = msgspec.json.decode(data, type=m.Hello)
-        except msgspec.MsgspecError:
+        except msgspec.MsgspecError as e:
             proto = _protocol_of(data)
-            why = (f"it speaks protocol {proto}, this run speaks {m.PROTOCOL}" if proto not in (None, m.PROTOCOL)
-                   else "its Hello is not valid")
-            self.rep.log.warning("refused a participant: %s", why)
-            return m.encode(m.Welcome(protocol=m.PROTOCOL, accepted=False, reason=why))
+            return self._refuse(f"it speaks protocol {proto}, this run speaks {m.PROTOCOL}"
+                                if proto not in (None, m.PROTOCOL) else f"its Hello is not valid ({e})")
         if hello.protocol != m.PROTOCOL:
-            why = f"{hello.name} speaks protocol {hello.protocol}, this run speaks {m.PROTOCOL}"
-            self.rep.log.warning("refused %s", why)
-            return m.encode(m.Welcome(protocol=m.PROTOCOL, accepted=False, reason=why))
+            return self._refuse(f"{hello.name} speaks protocol {hello.protocol}, this run speaks {m.PROTOCOL}")
+        if hello.name not in self.names:
+            return self._refuse(f"{hello.name!r} is not a participant of this run (robots 1..{len(self.names) - 2}, "
+                                "env, recorder)")
+        if hello.name in self.running:
+            return self._refuse(f"{hello.name} is already running (its liveliness token is up): a second process "
+                                "with its name?")
         self.members[hello.name] = m.Member(name=hello.name, controller=hello.controller,
                                             payload_kind=hello.payload_kind, payload_schema=hello.payload_schema,
                                             telemetry_schema=hello.telemetry_schema)
@@ -100,7 +109,7 @@ def run(sc: Scenario, params: BusParams, prefix: str = "plume", startup_timeout:
         handle_signals(node)
         rep = Reporter(node, keys, "coordinator")
         admission = Admission(sc, rep)
-        node.serve(keys("join"), admission.reply)
+        node.serve(keys("join"), admission.reply, m.schema_name(m.Welcome))
         node.listen(keys.inbox("clock"), keys.wake("clock"))
         node.subscribe(keys("stop"))
         node.watch_liveliness(keys.alive_all,
@@ -194,8 +203,7 @@ class Clock:
             if key in ENDINGS:
                 raise RunFailedError(ENDINGS[key])
             if key == ALIVE:
-                alive, name = data[:1] == b"1", data[1:].decode()
-                (self.alive.add if alive else self.alive.discard)(name)
+                self._alive(data[1:].decode(), data[:1] == b"1")
 
     def deadline_s(self, k: int) -> float:
         c = self.sc.clock
@@ -234,11 +242,14 @@ class Clock:
             elif isinstance(msg, m.Stop):
                 raise RunFailedError(f"stopped by another participant: {msg.reason}")
 
+    def _alive(self, key: str, alive: bool) -> None:
+        (self.alive.add if alive else self.alive.discard)(key)
+        (self.admission.running.add if alive else self.admission.running.discard)(self._name(key))
+
     def on_liveliness(self, k: int, key: str, alive: bool) -> None:
+        self._alive(key, alive)
         if alive:
-            self.alive.add(key)
             return
-        self.alive.discard(key)
         if key == self.keys.alive("env"):
             raise RunFailedError(f"the environment was lost at step {k} (t = {self.t(k):.2f} s)")
         if key == self.keys.alive("recorder"):

@@ -32,7 +32,7 @@ def test_committed_wire_schemas_are_the_types():
     """schemas/wire/*.json are generated from the msgspec types: a change to a type without
     `python -m schemas.wire` fails here."""
     want = wire.wire_files()
-    have = {p.name: p.read_bytes() for p in wire.WIRE_DIR.glob("*.json")}
+    have = {str(p.relative_to(wire.WIRE_DIR)): p.read_bytes() for p in wire.WIRE_DIR.rglob("*.json")}
     assert have == want
 
 
