@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, NamedTuple
@@ -80,13 +80,23 @@ class BusSchemas:
         self.keys = keys
         self._by_robot: dict[int, m.Member] = {}
         self._cache: dict[tuple[type, int | None], bytes] = {}
+        self._by_key: dict[str, bytes] = {}
 
     def start(self, start: m.Start) -> None:
         self._by_robot = {int(mb.name[6:]): mb for mb in start.members if mb.name.startswith("robot-")
                           and mb.name[6:].isdigit()}
         self._cache.clear()
+        self._by_key.clear()
 
     def of(self, key: str, kind: type) -> bytes:
+        """The schema of a message of type `kind` on `key`."""
+        try:
+            return self._by_key[key]
+        except KeyError:
+            self._by_key[key] = s = self._schema(key, kind)
+            return s
+
+    def _schema(self, key: str, kind: type) -> bytes:
         robot = None
         if kind is m.Command or kind is m.NeighbourMsg:
             ij = self.keys.robot_of(key)
@@ -101,6 +111,9 @@ class BusSchemas:
                 fields = {"payload": member.payload_schema}
             self._cache[ck] = schema_bytes(kind, fields)
         return self._cache[ck]
+
+
+_TITLES: dict[type, str] = {}  # schema names of message types, looked up once
 
 
 class RecordingWriter:
@@ -160,11 +173,22 @@ class RecordingWriter:
         self._counts[topic] = seq + 1
 
     def add(self, topic: str, kind: type, data: bytes, log_time_ns: int, publish_time_ns: int | None = None,
-            schema: bytes | None = None) -> None:
-        """Record `data` (the exact bytes from the bus, unchanged) on `topic` with `kind`'s JSON Schema."""
+            schema: bytes | Callable[[], bytes] | None = None) -> None:
+        """Record `data` (the exact bytes from the bus, unchanged) on `topic` with `kind`'s JSON Schema (or
+        `schema`, given or made on the topic's first message)."""
         known = self._channels.get(topic)
-        cid = known[0] if known is not None else self.channel(topic, title(kind), schema or schema_bytes(kind))
-        self.write(cid, topic, data, log_time_ns, publish_time_ns)
+        name = _TITLES.get(kind) or _TITLES.setdefault(kind, title(kind))
+        if known is None:
+            s = schema() if callable(schema) else schema
+            cid = self.channel(topic, name, s or schema_bytes(kind))
+        elif known[1] != name:
+            raise ValueError(f"topic {topic!r} already carries {known[1]}, not {name}")
+        else:
+            cid = known[0]
+        seq = self._counts.get(topic, 0)
+        self._writer.add_message(cid, log_time_ns, data,
+                                 log_time_ns if publish_time_ns is None else publish_time_ns, sequence=seq)
+        self._counts[topic] = seq + 1
 
     def add_view(self, v: View) -> None:
         cid = self.channel(v.topic, v.schema_name, v.schema, schema_encoding=v.schema_encoding,

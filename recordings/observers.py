@@ -75,7 +75,7 @@ class McapObserver:
             self.schemas.start(msg)
             if not self._layout_done:
                 self._layout(msg.members)
-        self.writer.add(key, kind, data, self._t_ns, publish_time_ns, schema=self.schemas.of(key, kind))
+        self.writer.add(key, kind, data, self._t_ns, publish_time_ns, schema=lambda: self.schemas.of(key, kind))
         if self.views is not None:
             self._views(self.views.feed(msg))
 

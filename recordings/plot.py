@@ -52,7 +52,7 @@ def _field_at(fields: list[Field], t: float) -> Field | None:
 def _robots(ax: Axes, a: Analysis, k: int, size: float = 40) -> None:
     """Robots of step k: boundary robots (first and last in ids) red circles, followers blue squares."""
     ids = a.truths[k].ids
-    x = np.asarray(a.truths[k].x, dtype=float).reshape(len(ids), 2)
+    x = np.asarray([(p.x, p.y) for p in a.truths[k].x], dtype=float).reshape(len(ids), 2)
     if len(ids) > 2:
         ax.scatter(x[1:-1, 0], x[1:-1, 1], s=size, marker="s", facecolors="none", edgecolors="blue",
                    linewidths=1.2, label="followers", zorder=4)
@@ -85,7 +85,7 @@ def _trajectories(ax: Axes, a: Analysis, fields: list[Field], vmax: float) -> ob
     im = _draw_field(ax, f, float(a.c0[-1]), vmax, contour="lime")
     for j in range(len(a.ids)):
         ax.plot(a.x[:, j, 0], a.x[:, j, 1], color="black", linewidth=0.7, alpha=0.8)
-    first = np.asarray(a.truths[0].x, dtype=float).reshape(-1, 2)
+    first = np.asarray([(p.x, p.y) for p in a.truths[0].x], dtype=float).reshape(-1, 2)
     ax.plot(first[:, 0], first[:, 1], "+", color="white", markersize=8, markeredgewidth=1.5,
             label="initial positions")
     _robots(ax, a, len(a.truths) - 1)

@@ -8,7 +8,7 @@ router, silently for the sender; a session without credentials or with a wrong p
 
 The chain can heal: when robot i is lost, i-1 and i+1 become neighbours, and the boundary robots are linked
 to each other, so after enough losses any two robots may be neighbours. A Zenoh policy is fixed when the
-router starts, so robot i may put `env/in/cmd/i` and `robot/*/in/from/i` (the inbox of any robot, from i), and
+router starts, so robot i may put `env/in/cmd/i` and `robot/j/in/from/i` for every other robot j of the run, and
 nothing else under `robot/` or `env/`. The ACL makes the sender's key its identity (only robot i's credentials
 can put `.../from/i` or `cmd/i`, and `schemas.validate` checks that the message names the same robot); which of
 those robots are *current* neighbours is enforced by the receiver, whose mailbox refuses, counts and reports a
@@ -81,7 +81,7 @@ def grants(keys: Keys, name: str, robot_ids: Sequence[int]) -> Grants:
     rid = _robot_id(name)
     if rid not in ids:
         raise ValueError(f"{name} is not a process of a run with robots {ids}")
-    return Grants(put=(keys("cmd", i=rid), keys.any("neighbour", j=rid), *own),
+    return Grants(put=(keys("cmd", i=rid), *(keys("neighbour", i=j, j=rid) for j in ids if j != rid), *own),
                   receive=(keys.inbox("robot", rid), keys("topology"), keys("stop")), query=join,
                   token=(keys.alive("robot", rid),), watch=coordinator_token)
 
@@ -146,11 +146,12 @@ def client_config(user: str | None = None, password: str | None = None, ca_pem: 
     """A process's zenoh configuration (JSON5 file contents): a client, no multicast scouting, no shared memory,
     its credentials, and the CA that signed the router's certificate, inline, so that the one file is all a
     process on another host needs besides --connect. It is used as written (services.bus.make_config)."""
-    transport: dict = {"shared_memory": {"enabled": False}}
+    transport: dict = {"shared_memory": {"enabled": False},
+                       "link": {"tx": {"queue": {"congestion_control": {"block": {"wait_before_close": 60_000_000}}}}}}
     if user is not None:
         transport["auth"] = {"usrpwd": {"user": user, "password": password}}
     if ca_pem is not None:
-        transport["link"] = {"tls": {"root_ca_certificate_base64": base64.b64encode(ca_pem).decode()}}
+        transport["link"]["tls"] = {"root_ca_certificate_base64": base64.b64encode(ca_pem).decode()}
     return {"mode": "client", "scouting": {"multicast": {"enabled": False}}, "transport": transport}
 
 

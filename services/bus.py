@@ -16,9 +16,11 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import functools
 import json
 import math
 import socket
+import sys
 import threading
 import time
 from collections import Counter
@@ -28,9 +30,13 @@ from pathlib import Path
 
 import zenoh
 
+from services.acl import INSECURE_WARNING
 from services.errors import BusError
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+# How long a link may stay blocked (a full receiver: a recorder waiting for its disk) before zenoh closes it and
+# loses what it held: zenoh's default is 5 s; a participant that takes nothing for a minute is lost anyway.
+BLOCK_BEFORE_CLOSE = ("transport/link/tx/queue/congestion_control/block/wait_before_close", "60000000")  # us
 INBOX_CAPACITY = 4096  # samples a process's inbox holds before zenoh waits for it (back-pressure, never loss)
 SCHEMA_PREFIX = "plume."
 
@@ -66,6 +72,7 @@ def make_config(p: BusParams) -> zenoh.Config:
             # shared memory wakes a zenoh thread 20 times a second in every process, idle or not: with 300
             # processes on 2 cores that was a fifth of the machine; every link here is TCP or TLS
             conf.insert_json5("transport/shared_memory/enabled", "false")
+            conf.insert_json5(*BLOCK_BEFORE_CLOSE)
             if not p.connect and p.mode in (None, "client"):
                 conf.insert_json5("connect/endpoints", json.dumps([DEFAULT_CONNECT]))
         if p.mode is not None:
@@ -146,14 +153,14 @@ class _Timer:
                 self._cond.notify()
 
     def _run(self) -> None:
-        with self._cond:
-            while True:
+        while True:
+            with self._cond:
                 left = self._deadline - time.monotonic()
-                if left <= 0:
-                    self._deadline = math.inf
-                    self._wake()
+                if left > 0:
+                    self._cond.wait(None if left == math.inf else left)
                     continue
-                self._cond.wait(None if left == math.inf else left)
+                self._deadline = math.inf
+            self._wake()  # outside the lock: a full inbox blocks this put until recv drains it, and recv arms us
 
 
 class Node:
@@ -167,6 +174,8 @@ class Node:
             hint = "" if params.mode == "router" else " (is the router up, and does it accept these credentials?)"
             raise BusError(f"cannot open a zenoh session ({params.mode or 'client'}, {where}): "
                            f"{_zenoh_error(e)}{hint}") from None
+        if params.insecure:
+            _warn_insecure()
         self.counts = Counts()
         self._pubs: dict[str, Publisher] = {}
         self._keep: list[object] = []
@@ -289,11 +298,16 @@ class Node:
         return None
 
 
+@functools.cache  # once per process, however many sessions it opens
+def _warn_insecure() -> None:
+    print(INSECURE_WARNING, file=sys.stderr, flush=True)
+
+
 def open_router(listen: list[str], extra: tuple[tuple[str, str], ...] = ()) -> Node:
     """The embedded router: a session in router mode that listens on `listen`; `extra` may hold access control
     (`services.acl.Access.router`). With RUST_LOG set (e.g. zenoh::net::routing::interceptor=trace), zenoh logs
     to stderr: that is where the router names each access it denies (user, message kind, key)."""
-    return Node(BusParams(mode="router", listen=tuple(listen), extra=extra))
+    return Node(BusParams(mode="router", listen=tuple(listen), extra=(BLOCK_BEFORE_CLOSE, *extra)))
 
 
 def init_logging() -> None:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import re
 import shutil
 import stat
@@ -29,14 +28,23 @@ from schemas import scenario as scn
 from schemas.keys import Keys
 from services import acl
 from services.bus import BusParams, Node, free_port
-from services.cli_common import BusError
-from services.coordinator import sim
+from services.coordinator.sim import simulate
+from services.errors import BusError
 from tests.conftest import kill_run
 
 UP = [sys.executable, "-c", "from services.coordinator.up import main; raise SystemExit(main())"]
 K = Keys()
 IDS = [1, 2, 3, 4, 5]
 MARK = 4242.4242  # in every forged message: it must appear nowhere in the recording
+REFUSED_S = 10.0  # spec: a session the router refuses fails within zenoh's open timeout (10 s), never hangs
+REFUSED_REGRESSION_S = 1.0  # measured 0.002-0.07 s per refusal (no credentials, a wrong password, an unknown
+# user, a router the CA did not sign), the slowest during a run at load average ~100 on 2 cores. A wall-clock time
+# on a shared machine: the bound catches a refusal that waits (a timeout, a retry loop), not a 2x slower one
+
+
+def to(sender: int, receiver: int) -> str:
+    """What `sender` puts for its neighbour `receiver` (the receiver's inbox)."""
+    return K("neighbour", i=receiver, j=sender)
 
 
 # -- the policy as data -------------------------------------------------------------------------------------
@@ -68,31 +76,41 @@ def test_default_deny_one_user_per_process():
     policy = acl.router_acl(K.prefix, IDS)
     assert policy["enabled"] and policy["default_permission"] == "deny"
     assert sorted(u for s in policy["subjects"] for u in s["usernames"]) == sorted(acl.process_names(IDS))
-    assert not puts("intruder", K.diagnostics) and not subscribes("intruder", K.everything)
+    assert not puts("intruder", K("diagnostics")) and not subscribes("intruder", K.everything)
 
 
 def test_a_robot_puts_only_its_command_its_messages_and_its_reports():
-    for key in (K.cmd(3), K.to(3, 2), K.to(3, 4), K.diagnostics, K.stats("robot-3")):
+    for key in (K("cmd", i=3), to(3, 2), to(3, 4), K("diagnostics"), K("stats", name="robot-3")):
         assert puts("robot-3", key), key
-    forbidden = (K.cmd(5), K.tick, K.topology, K.stop, K.sensors(3), K.sensors(5), K.truth, K.env_done,
-                 K.to(5, 3), K.to(3, 3), K.to(3, 6), K.stats("robot-5"), K.stats("env"), "other/robot/3/cmd")
+    forbidden = (K("cmd", i=5), K("tick"), K("start"), K("topology"), K("stop"), K("sensors", i=3),
+                 K("sensors", i=5), K("truth"), K("field"), K("flow"), K("done"), to(5, 3), to(5, 4),
+                 K.wake("robot", 5), K.wake("env"), K("stats", name="robot-5"), K("stats", name="env"),
+                 "other/robot/3/in/from/3", "other/env/in/cmd/3")
     for key in forbidden:
         assert not puts("robot-3", key), key
+
+
+def test_a_robot_puts_only_into_the_inboxes_of_the_other_robots_of_the_run():
+    """README, "Access control": robot i may put its messages for "other robots of the run", no more."""
+    assert not puts("robot-3", to(3, 3)), "robot 3 may put into its own inbox as its own neighbour"
+    assert not puts("robot-3", to(3, 6)), "robot 3 may put into the inbox of robot 6, which is not in the run"
 
 
 def test_after_a_heal_any_two_robots_may_talk_and_receivers_enforce_the_chain():
     """The policy is fixed at start; losses can make any pair neighbours (i-1, i+1; the boundary link)."""
     for i in IDS:
-        assert all(puts(f"robot-{i}", K.to(i, j)) == (i != j) for j in IDS)
-        assert all(subscribes(f"robot-{j}", K.to(i, j)) for j in IDS if j != i)
-    assert not subscribes("robot-4", K.to(5, 3)), "robot 4 must not read what robot 5 tells robot 3"
+        assert all(puts(f"robot-{i}", to(i, j)) for j in IDS if j != i)
+        assert all(subscribes(f"robot-{j}", to(i, j)) for j in IDS if j != i)
+        assert not any(puts(f"robot-{i}", to(j, k)) for j in IDS for k in IDS if j != i), "robot i speaks as j"
+    assert not subscribes("robot-4", to(5, 3)), "robot 4 must not read what robot 5 tells robot 3"
 
 
-def test_a_robot_subscribes_only_its_sensors_its_inbox_and_the_clock():
-    for key in (K.sensors(3), K.inbox(3), K.topology, K.stop):
+def test_a_robot_subscribes_only_its_inbox_and_the_clock():
+    for key in (K("sensors", i=3), to(2, 3), to(4, 3), K.inbox("robot", 3), K("topology"), K("stop")):
         assert subscribes("robot-3", key), key
-    for key in (K.sensors(5), K.inbox(5), K.cmd(5), K.all_cmds, K.tick, K.truth, K.field, K.everything,
-                K.diagnostics):
+    for key in (K("sensors", i=5), K.inbox("robot", 5), to(3, 5), K.any("neighbour", i=5), K.any("sensors"),
+                K("cmd", i=5), K.any("cmd"), K.inbox("env"), K("tick"), K("truth"), K("field"), K("flow"),
+                K("start"), K.everything, K("diagnostics"), K.any("stats")):
         assert not subscribes("robot-3", key), key
 
 
@@ -100,23 +118,30 @@ def test_tokens_queries_and_queryables():
     assert _may("robot-3", "liveliness_token", "ingress", K.alive("robot", 3))
     assert not _may("robot-3", "liveliness_token", "ingress", K.alive("robot", 5))
     assert not _may("robot-3", "liveliness_token", "ingress", K.alive("env"))
-    for user in ("env", "recorder", "robot-3"):  # they fetch the scenario from the coordinator
-        assert _may(user, "query", "ingress", K.scenario) and _may(user, "reply", "egress", K.scenario)
-    assert _may("coordinator", "declare_queryable", "ingress", K.scenario)
-    assert _may("coordinator", "reply", "ingress", K.scenario)
-    assert not _may("robot-3", "declare_queryable", "ingress", K.scenario)
-    assert not _may("robot-3", "reply", "ingress", K.scenario)
+    for user in ("env", "recorder", "robot-3"):  # they join (Hello -> Welcome with the scenario) and flush
+        assert _may(user, "query", "ingress", K("join")) and _may(user, "reply", "egress", K("join"))
+        assert not _may(user, "query", "ingress", K("status"))  # only the coordinator asks the environment
+    assert _may("coordinator", "declare_queryable", "ingress", K("join"))
+    assert _may("coordinator", "reply", "ingress", K("join"))
+    assert _may("env", "declare_queryable", "ingress", K("status")) and _may("env", "reply", "ingress", K("status"))
+    for user in ("robot-3", "recorder"):
+        for key in (K("join"), K("status")):
+            assert not _may(user, "declare_queryable", "ingress", key), (user, key)
+            assert not _may(user, "reply", "ingress", key), (user, key)
     assert _may("coordinator", "declare_liveliness_subscriber", "ingress", K.alive_all)
     assert _may("coordinator", "liveliness_token", "egress", K.alive("robot", 5))
     assert not _may("robot-3", "liveliness_token", "egress", K.alive("robot", 5))
 
 
 @pytest.mark.parametrize(("user", "may", "may_not"), [
-    ("env", [K.truth, K.field, K.env_done, K.sensors(1), K.sensors(5), K.diagnostics, K.stats("env")],
-     [K.cmd(1), K.tick, K.stop, K.topology, K.to(1, 2), K.sensors(6), K.stats("coordinator")]),
-    ("coordinator", [K.tick, K.topology, K.stop, K.diagnostics, K.stats("coordinator")],
-     [K.sensors(1), K.truth, K.cmd(1), K.env_done, K.stats("env")]),
-    ("recorder", [K.stop, K.diagnostics, K.stats("recorder")], [K.tick, K.truth, K.cmd(1), K.sensors(1)]),
+    ("env", [K("truth"), K("field"), K("flow"), K("done"), K("sensors", i=1), K("sensors", i=5), K("diagnostics"),
+             K("stats", name="env")],
+     [K("cmd", i=1), K("tick"), K("start"), K("stop"), K("topology"), to(1, 2), K.wake("robot", 1),
+      K("stats", name="coordinator")]),
+    ("coordinator", [K("tick"), K("start"), K("topology"), K("stop"), K("diagnostics"), K("stats", name="coordinator")],
+     [K("sensors", i=1), K("truth"), K("cmd", i=1), K("done"), to(1, 2), K("stats", name="env")]),
+    ("recorder", [K("stop"), K("diagnostics"), K("stats", name="recorder")],
+     [K("tick"), K("start"), K("truth"), K("cmd", i=1), K("sensors", i=1), K("done"), to(1, 2)]),
 ])
 def test_each_service_puts_only_its_keys(user, may, may_not):
     assert all(puts(user, k) for k in may), [k for k in may if not puts(user, k)]
@@ -125,10 +150,13 @@ def test_each_service_puts_only_its_keys(user, may, may_not):
 
 def test_only_the_recorder_receives_everything():
     assert subscribes("recorder", K.everything)
-    assert subscribes("env", K.all_cmds) and not subscribes("coordinator", K.all_cmds)  # it asks env/status
+    assert subscribes("env", K.any("cmd")) and not subscribes("coordinator", K.any("cmd"))  # it asks env/status
+    assert subscribes("env", K.inbox("env")) and subscribes("env", K("tick"))
     assert not any(subscribes(u, K.everything) for u in acl.process_names(IDS) if u != "recorder")
-    assert not subscribes("env", K.sensors(1)) and not subscribes("coordinator", K.truth)
-    assert subscribes("coordinator", K.env_done) and _may("coordinator", "query", "ingress", K.env_status)
+    assert not subscribes("env", K("sensors", i=1)) and not subscribes("coordinator", K("truth"))
+    assert not subscribes("env", K.inbox("clock")) and not subscribes("coordinator", K.inbox("env"))
+    assert subscribes("coordinator", K("done")) and subscribes("coordinator", K.inbox("clock"))
+    assert _may("coordinator", "query", "ingress", K("status"))
 
 
 def test_credentials_are_private_to_the_run(tmp_path):
@@ -185,12 +213,21 @@ def _refused(endpoint, config=None):
 
 def _forge(node, k):
     """Robot 5's command, a tick, and sensor readings, for step k: each would change the run if it arrived."""
-    node.put(K.cmd(5), m.encode(m.Command(step=k, t=MARK, id=5, tau=(MARK, MARK), r=MARK, u=(MARK, MARK),
-                                          saturated=False, mode="track", x_hat=(MARK, MARK), k4=MARK)))
-    node.put(K.tick, m.encode(m.Tick(step=k, t=MARK)))
+    v = m.Vec2(MARK, MARK)
+    node.put(K("cmd", i=5), m.encode(m.Command(step=k, t=MARK, id=5, tau=v, r=MARK, telemetry={"k4": MARK})),
+             m.schema_name(m.Command))
+    node.put(K("tick"), m.encode(m.Tick(step=k, t=MARK)), m.schema_name(m.Tick))
     for i in (3, 5):
-        node.put(K.sensors(i), m.encode(m.Sensors(step=k, t=MARK, id=i, x=(MARK, MARK), theta=0.0, c=MARK,
-                                                  grad_c=(MARK, 0.0), laplacian_c=0.0, v=(0.0, 0.0))))
+        node.put(K("sensors", i=i), m.encode(m.Sensors(step=k, t=MARK, id=i, x=v, theta=0.0, c=MARK,
+                                                       grad_c=m.Vec2(MARK, 0.0), laplacian_c=0.0,
+                                                       v=m.Vec2(0.0, 0.0))), m.schema_name(m.Sensors))
+
+
+def _reference_truth(robots: int, duration: float) -> list[bytes]:
+    """/truth of the same run in one process (plume-sim's loop, in memory)."""
+    sc = scn.load("puff")
+    run = simulate(scn.with_overrides(sc, robots=robots, t_end=sc.clock.t_deploy + duration))
+    return [raw for _, raw in run.collector.recording().truth_raw()]
 
 
 def _summary_counts(stdout):
@@ -218,11 +255,12 @@ def test_robot_3_cannot_command_robot_5_tick_the_clock_forge_sensors_or_read_the
         wrong["transport"]["auth"]["usrpwd"]["user"] = "intruder"
         (tmp_path / "intruder.json5").write_text(json.dumps(wrong))
         for config in (None, tmp_path / "wrong.json5", tmp_path / "intruder.json5"):
-            assert _refused(endpoint, config) < 10.0
+            took = _refused(endpoint, config)
+            assert took < REFUSED_S and took < REFUSED_REGRESSION_S, (config, took)
         as_robot_3 = BusParams(connect=(endpoint,), config_file=acl.config_file(creds, "robot-3"))
         with Node(as_robot_3) as reader, Node(as_robot_3) as thief:  # two sessions: one's own puts loop back to it
-            stolen: queue.Queue = queue.Queue()
-            reader.subscribe(K.sensors(5), to=stolen)
+            reader.listen(K.wake("robot", 3), K.wake("robot", 3))  # an inbox of its own (it may read robot/3/in/**)
+            reader.subscribe(K("sensors", i=5))  # each sample would come out of reader.recv
             zids = {str(reader.session.info.zid()), str(thief.session.info.zid())}
             time.sleep(0.2)
             for k in range(0, steps, 5):  # whichever step the run is at, some of these are for it
@@ -230,6 +268,9 @@ def test_robot_3_cannot_command_robot_5_tick_the_clock_forge_sensors_or_read_the
             time.sleep(0.5)
             assert p.poll() is None, "the attack must happen during the run"
             attempts = thief.counts.published
+            stolen = []
+            while (ev := reader.recv(0.2)) is not None:
+                stolen.append(ev[0])
         code, _, stderr = _finish(p)
     finally:
         kill_run(p)
@@ -237,28 +278,28 @@ def test_robot_3_cannot_command_robot_5_tick_the_clock_forge_sensors_or_read_the
     stdout = re.sub(r"\x1b\[[0-9;]*m", "", log.read_text())  # colours, if zenoh's log has any
     published, recorded = _summary_counts(stdout)
     assert published == recorded > 0
-    assert stolen.empty(), "robot 3 read robot 5's sensors"
+    assert stolen == [], "robot 3 read robot 5's sensors"
     rec = read_recording(out)
-    assert rec.topics[K.cmd(5)] == steps and rec.topics[K.tick] == steps + 1 and rec.topics[K.sensors(5)] == steps
+    assert rec.topics[K("cmd", i=5)] == steps and rec.topics[K("tick")] == steps + 1
+    assert rec.topics[K("sensors", i=5)] == steps
     marks = [t for t in rec.topics for _, data in rec.raw(t) if str(MARK).encode() in data]
     assert marks == [], f"forged messages reached the recorder on {set(marks)}"
-    ref = tmp_path / "sim.mcap"
-    sim.run(scn.with_overrides(scn.load("puff"), robots=5, t_end=duration), ref)
-    assert [r for _, r in rec.truth_raw()] == [r for _, r in read_recording(ref).truth_raw()]
+    assert [r for _, r in rec.truth_raw()] == _reference_truth(5, duration)
     # the router names the user on each key it refused (once, when the key is declared) ...
-    for what in (f"Put (ingress) on {K.cmd(5)}", f"Put (ingress) on {K.tick}", f"Put (ingress) on {K.sensors(5)}",
-                 f"Declare/Undeclare Subscriber (ingress) on {K.sensors(5)}"):
+    for what in (f"Put (ingress) on {K('cmd', i=5)}", f"Put (ingress) on {K('tick')}",
+                 f"Put (ingress) on {K('sensors', i=5)}",
+                 f"Declare/Undeclare Subscriber (ingress) on {K('sensors', i=5)}"):
         assert re.search(rf"Username\(robot-3\).* is unauthorized to {re.escape(what)}$", stdout, re.M), what
     # ... and counts every refused message by the session's id; no legitimate process was ever refused
     denied = re.findall(r"Using cached result: (\S+) is unauthorized to (.+) on (\S+)$", stdout, re.M)
     assert {z for z, _, _ in denied} == zids, "a process of the run was refused something it needs"
-    for key in (K.cmd(5), K.tick, K.sensors(3), K.sensors(5)):
+    for key in (K("cmd", i=5), K("tick"), K("sensors", i=3), K("sensors", i=5)):
         assert sum(1 for _, what, k in denied if what == "Put (ingress)" and k == key) == attempts[key], key
 
 
 @pytest.mark.slow
 def test_a_message_to_a_robot_that_is_not_its_neighbour_passes_the_router_and_is_refused_by_the_receiver(tmp_path):
-    """The policy lets robot 3 put robot/3/to/1 (a heal may make them neighbours); robot 1, whose neighbours
+    """The policy lets robot 3 put robot/1/in/from/3 (a heal may make them neighbours); robot 1, whose neighbours
     are 2 and 5, refuses, counts and reports every one (as not a neighbour, or as of a step it is not at:
     the mailbox's reasons are tested with the garbage of test_faults.py), and the run is unchanged. The summary
     compares only the keys participants published, so this traffic shows as a recorded key that robot 3's
@@ -273,10 +314,11 @@ def test_a_message_to_a_robot_that_is_not_its_neighbour_passes_the_router_and_is
                 as thief:
             time.sleep(0.2)
             for k in range(0, steps, 5):
-                thief.put(K.to(3, 1), m.encode(m.NeighbourMsg(step=k, t=MARK, sender=3, receiver=1,
-                                                              x_hat=(MARK, MARK), a_grad_c=(0.0, 0.0),
-                                                              boundary=False)))
-            sent = thief.counts.published[K.to(3, 1)]
+                payload = {"x_hat": {"x": MARK, "y": MARK}, "a_grad_c": {"x": 0.0, "y": 0.0}}
+                thief.put(to(3, 1), m.encode(m.NeighbourMsg(step=k, t=MARK, sender=3, receiver=1,
+                                                            kind="plume.PaperPayload", payload=payload)),
+                          m.schema_name(m.NeighbourMsg))
+            sent = thief.counts.published[to(3, 1)]
             time.sleep(0.5)
             assert p.poll() is None, "the attempt must happen during the run"
         code, stdout, stderr = _finish(p)
@@ -286,13 +328,12 @@ def test_a_message_to_a_robot_that_is_not_its_neighbour_passes_the_router_and_is
     summary = json.loads(stdout)
     assert summary["published"] == summary["recorded"]
     rec = read_recording(out)
-    robot_1, robot_3 = (next(m.decoder(m.Stats).decode(d) for _, d in rec.raw(K.stats(f"robot-{i}"))) for i in (1, 3))
-    assert rec.topics[K.to(3, 1)] == sent and K.to(3, 1) not in robot_3.published
-    assert robot_1.dropped == {K.to(3, 1): sent}
-    assert any(d.source == "robot-1" and d.detail.startswith(K.to(3, 1)) for d in rec.diagnostics())
-    ref = tmp_path / "sim.mcap"
-    sim.run(scn.with_overrides(scn.load("puff"), robots=5, t_end=duration), ref)
-    assert [r for _, r in rec.truth_raw()] == [r for _, r in read_recording(ref).truth_raw()]
+    robot_1, robot_3 = (next(m.decoder(m.Stats).decode(d) for _, d in rec.raw(K("stats", name=f"robot-{i}")))
+                        for i in (1, 3))
+    assert rec.topics[to(3, 1)] == sent and to(3, 1) not in robot_3.published
+    assert robot_1.dropped == {to(3, 1): sent}
+    assert any(d.source == "robot-1" and d.detail.startswith(to(3, 1)) for d in rec.diagnostics())
+    assert [r for _, r in rec.truth_raw()] == _reference_truth(5, duration)
 
 
 def _openssl(*args, cwd):
@@ -332,7 +373,8 @@ def test_tls_on_loopback_with_access_control(tmp_path):
         other = tmp_path / "other.json5"
         other.write_text(json.dumps(acl.client_config(**good["transport"]["auth"]["usrpwd"],
                                                       ca_pem=(tmp_path / "other-ca.pem").read_bytes())))
-        assert _refused(endpoint, other) < 10.0, "a router the client's CA did not sign must be refused"
+        took = _refused(endpoint, other)  # a router the client's CA did not sign must be refused
+        assert took < REFUSED_S and took < REFUSED_REGRESSION_S, took
         code, stdout, stderr = _finish(p)
     finally:
         kill_run(p)
@@ -355,6 +397,8 @@ def test_insecure_lets_anyone_in_and_says_so(tmp_path):
     finally:
         kill_run(p)
     assert code == 0, stderr[-2000:]
-    assert acl.INSECURE_WARNING in stderr and acl.INSECURE_WARNING in out.with_suffix(".log").read_text()
+    assert acl.INSECURE_WARNING in stderr
+    log = out.with_suffix(".log").read_text()  # every child's stderr: each says so too (README, "Access control")
+    assert log.count(acl.INSECURE_WARNING) >= 5, "recorder, coordinator, env and 2 robots each warn on stderr"
     assert "--insecure" in read_recording(out).metadata()["run"]["command"]
     assert json.loads(stdout)["published"] == json.loads(stdout)["recorded"]

@@ -17,8 +17,8 @@ from schemas import messages as m
 from schemas import scenario as scn
 from schemas.keys import Keys
 from services.bus import BusParams, Node, free_port
-from services.cli_common import BusError
-from services.coordinator import sim
+from services.coordinator.sim import simulate
+from services.errors import EXIT_FAILED, BusError
 from tests.conftest import kill_run, processes_started_by
 
 pytestmark = pytest.mark.slow
@@ -75,7 +75,7 @@ def test_the_team_spreads_evenly_again_after_a_heal(tmp_path):
 def test_abort_names_the_robot_the_step_and_the_time(tmp_path):
     code, _, stderr, out = _up(tmp_path, "--robots", "4", "--duration", "3", "--on-robot-loss", "abort",
                                "--fault", "kill:robot-2@t=3")
-    assert code != 0
+    assert code == EXIT_FAILED
     assert "robot 2 lost at step 100 (t = 3.00 s)" in stderr and "Traceback" not in stderr
     rec = read_recording(out)
     assert not rec.truncated and rec.truth_raw()
@@ -95,10 +95,10 @@ def test_a_frozen_robot_is_named_at_the_deadline_then_lost_and_cannot_come_back(
     assert lost
     truths = [t for t, _ in rec.truth_raw()]
     assert all(3 not in t.ids for t in truths if t.step > lost[0].step)
-    stale = [c for _, c in rec.raw("plume/robot/3/cmd") if m.decoder(m.Command).decode(c).step >= lost[0].step]
-    stats = {st.source: st for st in (m.decoder(m.Stats).decode(d) for t in rec.topics if "/stats/" in t
-                                      for _, d in rec.raw(t))}
-    assert stats["env"].dropped.get("plume/robot/3/cmd", 0) == len(stale), "every stale command was refused"
+    cmd3 = Keys()("cmd", i=3)
+    stale = [c for _, c in rec.raw(cmd3) if m.decoder(m.Command).decode(c).step >= lost[0].step]
+    stats = {st.source: st for st in rec.decoded("stats", m.Stats)}
+    assert stats["env"].dropped.get(cmd3, 0) == len(stale), "every stale command was refused"
     log = out.with_suffix(".log").read_text()
     assert "[robot-3" in log and ("dropped from the chain" in log or "coordinator is gone" in log)
 
@@ -107,7 +107,7 @@ def test_a_frozen_robot_is_named_at_the_deadline_then_lost_and_cannot_come_back(
 def test_losing_the_environment_or_the_coordinator_ends_the_run_cleanly(tmp_path, target):
     t0 = time.monotonic()
     code, _, stderr, out = _up(tmp_path, "--robots", "3", "--duration", "20", "--fault", f"kill:{target}@t=3")
-    assert code != 0 and "Traceback" not in stderr
+    assert code == EXIT_FAILED and "Traceback" not in stderr
     assert time.monotonic() - t0 < 60
     rec = read_recording(out)
     assert not rec.truncated and len(rec.truth_raw()) >= 100
@@ -118,30 +118,32 @@ def test_losing_the_environment_or_the_coordinator_ends_the_run_cleanly(tmp_path
 def _garbage(keys: Keys, step: int):
     """Messages that must change nothing: undecodable, wrong type, non-finite, outside the domain, past, future,
     from a robot that is not a neighbour."""
-    s = m.Sensors(step=step, t=0.0, id=2, x=(1.0, 1.0), theta=0.0, c=0.1, grad_c=(0.1, 0.0), laplacian_c=0.0,
-                  v=(0.0, 0.0))
-    n = m.NeighbourMsg(step=step, t=0.0, sender=4, receiver=2, x_hat=(0.0, 0.0), a_grad_c=(0.0, 1.0), boundary=False)
-    c = m.Command(step=step, t=0.0, id=2, tau=(9.0, 9.0), r=0.0, u=(9.0, 9.0), saturated=False, mode="track",
-                  x_hat=(0.0, 0.0), k4=0.0)
+    v = m.Vec2
+    s = m.Sensors(step=step, t=0.0, id=2, x=v(1.0, 1.0), theta=0.0, c=0.1, grad_c=v(0.1, 0.0), laplacian_c=0.0,
+                  v=v(0.0, 0.0))
+    n = m.NeighbourMsg(step=step, t=0.0, sender=4, receiver=2, kind="plume.PaperPayload",
+                       payload={"x_hat": {"x": 0.0, "y": 0.0}, "a_grad_c": {"x": 0.0, "y": 1.0}})
+    c = m.Command(step=step, t=0.0, id=2, tau=v(9.0, 9.0), r=0.0)
     raw = msgspec.json.encode
-    yield keys.sensors(2), b"\xff\x00 not json"
-    yield keys.sensors(2), m.encode(m.Tick(step=step, t=0.0))
-    yield keys.sensors(2), m.encode(s).replace(b'"c":0.1', b'"c":NaN')
-    yield keys.sensors(2), m.encode(s).replace(b'"c":0.1', b'"c":1e999')
-    yield keys.sensors(2), m.encode(msgspec.structs.replace(s, x=(500.0, 500.0)))
-    yield keys.sensors(2), m.encode(msgspec.structs.replace(s, step=step - 50))
-    yield keys.sensors(2), m.encode(msgspec.structs.replace(s, step=step + 50))
-    yield keys.to(4, 2), m.encode(n)  # robot 4 is not robot 2's neighbour
-    yield keys.to(1, 2), m.encode(msgspec.structs.replace(n, sender=1, step=step - 30))
-    yield keys.to(1, 2), m.encode(msgspec.structs.replace(n, sender=1, step=step + 30))
-    yield keys.cmd(2), m.encode(msgspec.structs.replace(c, step=step + 40))
-    yield keys.cmd(2), m.encode(msgspec.structs.replace(c, step=step - 40))
-    yield keys.cmd(7), m.encode(msgspec.structs.replace(c, id=7))
-    yield keys.cmd(2), raw({"step": step})
-    yield keys.tick, m.encode(m.Tick(step=step + 100, t=0.0))
-    yield keys.env_done, m.encode(m.EnvDone(step=step + 100, t=0.0, commands=0))
-    yield keys.topology, raw({"step": "x"})
-    yield "plume/robot/x/cmd", m.encode(c)  # not a robot key at all
+    sensors, cmd = keys("sensors", i=2), keys("cmd", i=2)
+    yield sensors, b"\xff\x00 not json"
+    yield sensors, m.encode(m.Tick(step=step, t=0.0))
+    yield sensors, m.encode(s).replace(b'"c":0.1', b'"c":NaN')
+    yield sensors, m.encode(s).replace(b'"c":0.1', b'"c":1e999')
+    yield sensors, m.encode(msgspec.structs.replace(s, x=v(500.0, 500.0)))
+    yield sensors, m.encode(msgspec.structs.replace(s, step=step - 50))
+    yield sensors, m.encode(msgspec.structs.replace(s, step=step + 50))
+    yield keys("neighbour", i=2, j=4), m.encode(n)  # robot 4 is not robot 2's neighbour
+    yield keys("neighbour", i=2, j=1), m.encode(msgspec.structs.replace(n, sender=1, step=step - 30))
+    yield keys("neighbour", i=2, j=1), m.encode(msgspec.structs.replace(n, sender=1, step=step + 30))
+    yield cmd, m.encode(msgspec.structs.replace(c, step=step + 40))
+    yield cmd, m.encode(msgspec.structs.replace(c, step=step - 40))
+    yield keys("cmd", i=7), m.encode(msgspec.structs.replace(c, id=7))
+    yield cmd, raw({"step": step})
+    yield keys("tick"), m.encode(m.Tick(step=step + 100, t=0.0))
+    yield keys("done"), m.encode(m.EnvDone(step=step + 100, t=0.0, commands=0))
+    yield keys("topology"), raw({"step": "x"})
+    yield "plume/robot/x/in/sensors", m.encode(s)  # not a robot key at all
 
 
 def test_garbage_on_every_key_changes_nothing(tmp_path):
@@ -155,14 +157,14 @@ def test_garbage_on_every_key_changes_nothing(tmp_path):
     try:
         keys = Keys()
         with _connect(f"tcp/127.0.0.1:{port}", p) as node:
-            node.subscribe(keys.tick)
+            node.listen(keys.inbox("flooder"), keys.wake("flooder"))
+            node.subscribe(keys("tick"))
             end = time.monotonic() + 90
             while p.poll() is None and time.monotonic() < end:
-                try:
-                    _, data = node.inbox.get(timeout=0.5)
-                except Exception:
+                ev = node.recv(0.5)
+                if ev is None:
                     continue
-                step = m.decoder(m.Tick).decode(data).step
+                step = m.decoder(m.Tick).decode(ev[1]).step
                 if step != last + 1:  # our own forged ticks come back to us too: answer the real clock only
                     continue
                 last = step
@@ -176,12 +178,11 @@ def test_garbage_on_every_key_changes_nothing(tmp_path):
     # 4: the recording holds the flood besides what the participants published, so the counts differ on purpose
     assert p.returncode in (0, 4), stderr[-2000:]
     assert sent > 100
-    ref = tmp_path / "ref.mcap"
-    sim.run(scn.with_overrides(scn.load("paper-multi"), robots=3, t_end=4.0), ref)
+    ref = simulate(scn.with_overrides(scn.load("paper-multi"), robots=3, t_end=4.0))
     got = [raw for _, raw in read_recording(out).truth_raw()]
-    assert got == [raw for _, raw in read_recording(ref).truth_raw()]
+    assert got == [raw for _, raw in ref.collector.recording().truth_raw()]
     rec = read_recording(out)
-    stats = [m.decoder(m.Stats).decode(d) for t in rec.topics if "/stats/" in t for _, d in rec.raw(t)]
+    stats = rec.decoded("stats", m.Stats)
     dropped = sum(sum(st.dropped.values()) for st in stats)
     # every bad message is refused by each process that receives it (at least one: the key has a subscriber,
     # except the one that is not a robot key, which only the recorder receives and keeps on plume/rejected)

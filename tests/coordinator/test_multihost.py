@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import json
 import os
 import shlex
 import shutil
@@ -22,8 +23,9 @@ from pathlib import Path
 import pytest
 
 from recordings.mcap_io import read_recording
+from schemas import messages as m
 from schemas import scenario as scn
-from services.coordinator import sim
+from services.coordinator.sim import simulate
 from tests.conftest import kill_run, processes_started_by
 
 pytestmark = pytest.mark.slow
@@ -135,11 +137,12 @@ def _text(path: Path) -> str:
     return path.read_text(errors="replace") if path.exists() else ""
 
 
-def _reference(tmp_path: Path, duration: float) -> list[bytes]:
+def _reference(duration: float) -> list[bytes]:
+    """/truth of the same run in one process (plume-sim's loop, in memory)."""
     base = scn.load("paper-multi")
-    ref = tmp_path / "ref.mcap"
-    sim.run(scn.with_overrides(base, robots=ROBOTS, t_end=base.clock.t_deploy + duration), ref)
-    return [raw for _, raw in read_recording(ref).truth_raw()]
+    run = simulate(scn.with_overrides(base, robots=ROBOTS, t_end=base.clock.t_deploy + duration))
+    assert run.ok, run.reason
+    return [raw for _, raw in run.collector.recording().truth_raw()]
 
 
 def test_robots_on_two_other_hosts_give_the_single_host_truth(tmp_path, lan):
@@ -147,13 +150,15 @@ def test_robots_on_two_other_hosts_give_the_single_host_truth(tmp_path, lan):
     assert code == 0, stderr[-3000:]
     assert [a.returncode for a in agents] == [0] * ROBOTS, stderr[-2000:]
     assert "loopback only" not in stderr and f"robot-{ROBOTS} joined" in stderr
-    import json
-
     summary = json.loads(stdout)
-    assert summary["published"] == summary["recorded"] > 0 and summary["participants_reporting"] == ROBOTS + 2
-    got = [raw for _, raw in read_recording(out).truth_raw()]
+    assert summary["published"] == summary["recorded"] > 0 and summary["differ"] == []
+    assert summary["no_stats_from"] == [], "every participant's Stats reached the recorder (robots on b and c too)"
+    rec = read_recording(out)
+    stats = {st.source for st in rec.decoded("stats", m.Stats)}
+    assert stats >= {"coordinator", "env", *(f"robot-{i}" for i in range(1, ROBOTS + 1))}
+    got = [raw for _, raw in rec.truth_raw()]
     assert len(got) == 201
-    assert got == _reference(tmp_path, 2.0), "the three-host /truth differs from plume-sim's"
+    assert got == _reference(2.0), "the three-host /truth differs from plume-sim's"
 
 
 def test_a_host_cut_off_mid_run_loses_its_robots_and_the_run_goes_on(tmp_path, lan):

@@ -16,7 +16,7 @@ import pytest
 
 from recordings.mcap_io import read_recording
 from schemas import scenario as scn
-from services.coordinator import sim
+from services.coordinator.sim import simulate
 from tests.conftest import kill_run, processes_started_by
 
 pytestmark = pytest.mark.slow
@@ -59,9 +59,8 @@ def test_distributed_run_equals_the_reference(tmp_path, robots, scenario, durati
     assert code == 0, stderr[-2000:]
     summary = json.loads(stdout)
     assert summary["published"] == summary["recorded"] > 0
-    ref = tmp_path / "sim.mcap"
-    sim.run(scn.with_overrides(scn.load(scenario), robots=robots, t_end=2.0 + duration), ref)
-    a, b = _truth_bytes(out), _truth_bytes(ref)
+    ref = simulate(scn.with_overrides(scn.load(scenario), robots=robots, t_end=2.0 + duration))
+    a, b = _truth_bytes(out), [raw for _, raw in ref.collector.recording().truth_raw()]
     assert len(a) == round(duration / 0.01) + 1
     assert a == b, "the distributed /truth differs from plume-sim's"
 
@@ -120,7 +119,10 @@ def test_children_leave_when_plume_up_is_killed(tmp_path):
 
 @pytest.mark.parametrize(("args", "says"), [
     (["--robots", "0"], "at least 1"),
-    (["--robots", "2", "--listen", "tcp/nonsense"], "not an endpoint"),
+    (["--robots", "2", "--listen", "tcp/nonsense"], "(router, tcp/nonsense): invalid socket address"),
+    (["--robots", "2", "--listen", "nonsense"], "not an endpoint"),
+    (["--robots", "2", "--controller", "no-such"], "not a built-in"),
+    (["--robots", "2", "--law", "printed", "--controller", "paper"], "disagree"),
     (["--robots", "2", "--scenario", "no-such"], "no such built-in"),
     (["--robots", "2", "--duration", "-1"], "positive"),
 ])

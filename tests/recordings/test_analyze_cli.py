@@ -1,7 +1,9 @@
-"""plume-analyze on hand-built recordings with known answers (tolerance 1e-12 unless stated)."""
+"""plume-analyze on hand-built recordings with known answers (tolerance 1e-12 unless stated); --compare's exit
+status (1 when the /truth bytes differ, whatever else differs); recordings of the first wire protocol."""
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import shutil
@@ -11,15 +13,17 @@ import sys
 import numpy as np
 import pytest
 
-from recordings.analyze_cli import main
-from recordings.mcap_io import RecordingWriter, time_ns
+from recordings.mcap_io import RecordingWriter, View, time_ns
+from schemas import messages as m
 from schemas.keys import Keys
-from schemas.messages import Command, Diagnostic, FieldSnapshot, Truth, encode
+from schemas.messages import Command, Diagnostic, FieldSnapshot, Stats, Truth, Vec2, encode
+from services.analyze import main, run
 
 K = Keys()
 C0 = 0.1
 DT = 0.1
 TOL = 1e-12
+RUN = {"protocol": str(m.PROTOCOL), "prefix": K.prefix}  # what every recording of protocol 2 says of itself
 
 
 def circle(n: int, r: float = 2.0) -> np.ndarray:
@@ -28,27 +32,33 @@ def circle(n: int, r: float = 2.0) -> np.ndarray:
 
 
 def record(path, frames, *, ids=None, diagnostics=(), field=False, meta=None, chunk_size=256 * 1024,
-           commands=False):
-    """One Truth per frame (x: (n, 2), c: (n,)) at t = k DT; optionally Commands, fields, diagnostics."""
+           commands=False, stats=(), truth_bytes=None):
+    """One Truth per frame (x: (n, 2), c: (n,)) at t = k DT; optionally Commands, fields, diagnostics, Stats
+    (at the end); `truth_bytes(k, data)` may change the bytes of step k's Truth."""
     with RecordingWriter(path, chunk_size=chunk_size) as w:
-        w.add_metadata("run", meta or {"scenario": "hand-built", "law": "default"})
+        w.add_metadata("run", {**RUN, **(meta or {"scenario": "hand-built", "controller": "paper"})})
         for k, (x, c) in enumerate(frames):
             t = k * DT
             rid = list(range(len(x))) if ids is None else ids[k]
-            tr = Truth(k, t, rid, [tuple(p) for p in np.asarray(x).tolist()], [0.0] * len(rid),
+            tr = Truth(k, t, rid, [Vec2(*p) for p in np.asarray(x).tolist()], [0.0] * len(rid),
                        np.asarray(c, dtype=float).tolist(), C0)
-            w.add(K.truth, Truth, encode(tr), time_ns(t))
+            data = encode(tr) if truth_bytes is None else truth_bytes(k, encode(tr))
+            w.add(K("truth"), Truth, data, time_ns(t))
             if field:
                 gx, gy = np.meshgrid(np.arange(20) + 0.5, np.arange(10) + 0.5)
-                cf = (3 * np.exp(-((gx - 10) ** 2 + (gy - 5) ** 2) / 8)).astype("<f4")
-                w.add(K.field, FieldSnapshot, encode(FieldSnapshot(k, t, 0.0, 0.0, 1.0, 1.0, 20, 10,
-                                                                   cf.tobytes())), time_ns(t))
+                cf = 3 * np.exp(-((gx - 10) ** 2 + (gy - 5) ** 2) / 8)
+                w.add(K("field"), FieldSnapshot, encode(FieldSnapshot(k, t, 0.0, 0.0, 1.0, 1.0, 20, 10,
+                                                                      m.pack_grid(cf))), time_ns(t))
             for i in rid if commands else ():
-                w.add(K.cmd(i), Command, encode(Command(k, t, i, (1.0, 0.0), 0.0, (1.0, 0.0), False, "track",
-                                                        tuple(np.asarray(x)[i].tolist()), 3.0)), time_ns(t))
+                xi = np.asarray(x)[i].tolist()
+                w.add(K("cmd", i=i), Command, encode(Command(k, t, i, Vec2(1.0, 0.0), 0.0, {
+                    "u": {"x": 1.0, "y": 0.0}, "saturated": False, "mode": "track",
+                    "x_hat": {"x": xi[0], "y": xi[1]}, "k4": 3.0})), time_ns(t))
             for d in diagnostics:
                 if d.step == k:
-                    w.add(K.diagnostics, Diagnostic, encode(d), time_ns(t))
+                    w.add(K("diagnostics"), Diagnostic, encode(d), time_ns(t))
+        for st in stats:
+            w.add(K("stats", name=st.source), Stats, encode(st), time_ns(len(frames) * DT))
 
 
 def steady(x, c, steps=5):
@@ -72,7 +82,7 @@ def test_even_circle_tracking_and_formation(tmp_path, capsys, offset, expected):
         assert d["formation_error"][key] == pytest.approx(0.0, abs=TOL)
     assert len(d["tracking_error"]["series"]) == 5
     assert d["tracking_error"]["series"][0] == [0.0, pytest.approx(expected, abs=TOL)]
-    assert d["scenario"] == "hand-built" and d["law"] == "default"
+    assert d["scenario"] == "hand-built" and d["controller"] == "paper" and d["protocol"] == m.PROTOCOL
     assert d["formation_error"]["settled_at"] == 0.0
 
 
@@ -152,15 +162,51 @@ def test_compare_same_and_perturbed(tmp_path, capsys):
     moved = circle(4)
     moved[2] += (0.3, 0.4)
     record(c, [*frames[:2], (moved, np.full(4, C0)), frames[3]])
-    same = analyse_json(capsys, a, "--compare", str(b))["compare"]
+    assert main([str(a), "--json", "--compare", str(b)]) == 0
+    same = json.loads(capsys.readouterr().out)["compare"]
     assert same["truth_identical"] is True and same["max_trajectory_difference"] == 0.0
-    diff = analyse_json(capsys, a, "--compare", str(c))["compare"]
+    assert main([str(a), "--json", "--compare", str(c)]) == 1
+    diff = json.loads(capsys.readouterr().out)["compare"]
     assert diff["truth_identical"] is False
     assert diff["max_trajectory_difference"] == pytest.approx(0.5, abs=TOL)
     assert diff["analysis"]["robots"] == 4
-    assert main([str(a), "--compare", str(c)]) == 0
+    assert main([str(a), "--compare", str(c)]) == 1  # the table too: the exit status gates a script
     out = capsys.readouterr().out
     assert "byte-identical: no" in out and "0.5 m" in out
+    assert main([str(a), "--compare", str(b)]) == 0
+    assert "byte-identical: yes" in capsys.readouterr().out
+
+
+def test_compare_exits_1_when_the_truth_bytes_differ_and_only_then(tmp_path, capsys):
+    """Only /truth counts: Stats and diagnostics always differ between two runs of the same scenario; a /truth
+    that decodes to the same values but is not the same bytes differs."""
+    frames = steady(circle(4), np.full(4, C0), steps=4)
+    a, b, spaced, other_c = (tmp_path / f"{n}.mcap" for n in ("a", "b", "spaced", "other_c"))
+    record(a, frames, stats=[Stats("env", {K("truth"): 4}, {}, cpu_s=1.0)],
+           diagnostics=[Diagnostic(1, 0.1, "coordinator", "warning", "step 1 late", "1.2 s", wall=1.0)])
+    record(b, frames, stats=[Stats("env", {K("truth"): 4}, {K("tick"): 4}, cpu_s=2.5),
+                             Stats("robot-1", {}, {}, cpu_s=0.1)],
+           diagnostics=[Diagnostic(2, 0.2, "robot-3", "info", "something else", wall=2.0)])
+    record(spaced, frames, truth_bytes=lambda k, data: data + b" " if k == 3 else data)  # same values, other bytes
+    record(other_c, frames, truth_bytes=lambda k, data: data.replace(b'"c0":0.1', b'"c0":0.1000000000000001')
+           if k == 2 else data)  # the same trajectories, another c0 at one step
+    err = io.StringIO()
+    assert run(str(a), other=str(b), out=io.StringIO(), err=err) == 0 and err.getvalue() == ""
+    for path in (spaced, other_c):
+        out = io.StringIO()
+        assert run(str(a), other=str(path), as_json=True, out=out, err=io.StringIO()) == 1, path.name
+        cmp = json.loads(out.getvalue())["compare"]
+        assert cmp["truth_identical"] is False and cmp["max_trajectory_difference"] == 0.0, path.name
+    assert run(str(spaced), other=str(spaced), out=io.StringIO(), err=io.StringIO()) == 0
+    capsys.readouterr()
+
+
+def test_compare_runs_of_other_robots_or_steps_is_not_identical(tmp_path, capsys):
+    a, shorter = tmp_path / "a.mcap", tmp_path / "shorter.mcap"
+    record(a, steady(circle(4), np.full(4, C0), steps=4))
+    record(shorter, steady(circle(4), np.full(4, C0), steps=3))
+    assert main([str(a), "--compare", str(shorter)]) == 1
+    assert "trajectories not compared: the robot ids or the steps differ" in capsys.readouterr().out
 
 
 def test_robot_lost_mid_run(tmp_path, capsys):
@@ -180,12 +226,12 @@ def test_truncated_recording_is_analysed_as_far_as_it_goes(tmp_path, capsys):
     blob = full.read_bytes()
     cut.write_bytes(blob[: len(blob) // 2])
     assert main([str(cut), "--json"]) == 0
-    io = capsys.readouterr()
-    d = json.loads(io.out)
+    got = capsys.readouterr()
+    d = json.loads(got.out)
     assert 0 < d["steps"] < 300
     assert d["recording"]["truncated"] is True and d["recording"]["steps_lost"] == 300 - d["steps"]
-    assert f"recording truncated: {d['steps']} steps read" in io.err
-    assert "the file ends before its footer" in io.err
+    assert f"recording truncated: {d['steps']} steps read" in got.err
+    assert "the file ends before its footer" in got.err
     assert main([str(cut)]) == 0
     assert "recording truncated" in capsys.readouterr().out
 
@@ -197,27 +243,53 @@ def _bad_inputs(tmp_path):
     empty.write_bytes(b"")
     no_truth = tmp_path / "no_truth.mcap"
     with RecordingWriter(no_truth) as w:
-        w.add(K.cmd(0), Command, b"{}", 0)
+        w.add_metadata("run", RUN)
+        w.add(K("cmd", i=0), Command, b"{}", 0)
     no_messages = tmp_path / "no_messages.mcap"
-    RecordingWriter(no_messages).start().finish()
+    with RecordingWriter(no_messages) as w:
+        w.add_metadata("run", RUN)
+    bad_truth = tmp_path / "bad_truth.mcap"
+    with RecordingWriter(bad_truth) as w:
+        w.add_metadata("run", RUN)
+        w.add(K("truth"), Truth, b'{"step": 0}', 0)  # recorded as it came, but not a Truth
+    newer = tmp_path / "newer.mcap"
+    with RecordingWriter(newer) as w:
+        w.add_metadata("run", {**RUN, "protocol": str(m.PROTOCOL + 1)})
     return {"not an MCAP file": garbage, "empty file": empty, "no /truth channel": no_truth,
-            "empty recording": no_messages, "no such file": tmp_path / "missing.mcap"}
+            "empty recording": no_messages, "no such file": tmp_path / "missing.mcap",
+            "does not decode as plume.Truth": bad_truth, f"recorded with wire protocol {m.PROTOCOL + 1}": newer}
 
 
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys):
     for message, path in _bad_inputs(tmp_path).items():
         assert main([str(path), "--json"]) == 2, message
-        io = capsys.readouterr()
-        assert io.out == ""
-        lines = io.err.splitlines()
-        assert len(lines) == 1, io.err
-        assert message in lines[0] and "Traceback" not in io.err
+        got = capsys.readouterr()
+        assert got.out == ""
+        lines = got.err.splitlines()
+        assert len(lines) == 1, got.err
+        assert message in lines[0] and "Traceback" not in got.err
 
 
 def test_entry_point_prints_no_traceback(tmp_path):
     exe = shutil.which("plume-analyze")
-    cmd = [exe] if exe else [sys.executable, "-m", "recordings.analyze_cli"]
+    cmd = [exe] if exe else [sys.executable, "-m", "services.analyze"]
     r = subprocess.run([*cmd, str(_bad_inputs(tmp_path)["not an MCAP file"])], capture_output=True, text=True,
                        timeout=60, check=False)
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
+
+
+def test_a_protocol_1_recording_is_analysed(tmp_path, capsys):
+    """Recordings of the first wire protocol (positions as [x, y], no protocol metadata) are still analysed."""
+    p = tmp_path / "v1.mcap"
+    x = circle(4)
+    with RecordingWriter(p) as w:
+        w.add_metadata("run", {"scenario": "paper-multi", "law": "default"})
+        for k in range(3):
+            data = json.dumps({"step": k, "t": 2.0 + k * DT, "ids": [1, 2, 3, 4], "x": x.tolist(),
+                               "theta": [0.0] * 4, "c": [C0 + 0.01] * 4, "c0": C0}).encode()
+            w.add_view(View("plume/env/truth", "plume.Truth", b"{}", data, time_ns(2.0 + k * DT)))
+    d = analyse_json(capsys, p)
+    assert (d["protocol"], d["robots"], d["steps"], d["controller"]) == (1, 4, 3, "default")
+    assert d["tracking_error"]["final"] == pytest.approx(0.01, abs=TOL)
+    assert d["formation_error"]["final"] == pytest.approx(0.0, abs=TOL)

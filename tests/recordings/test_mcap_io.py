@@ -1,30 +1,38 @@
-"""RecordingWriter / read_recording: round trip, schemas, metadata, and a file cut short."""
+"""RecordingWriter / read_recording: round trip, schemas, metadata, attachments, protocol 1 files, a file cut short."""
 
 from __future__ import annotations
 
 import io
 import json
 
+import msgspec
+import numpy as np
 import pytest
+from mcap.data_stream import ReadDataStream
 from mcap.reader import SeekingReader
-from mcap.records import Chunk, Message
+from mcap.records import Chunk, Footer, Message
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType
 
-from recordings.mcap_io import RecordingError, RecordingWriter, read_recording, time_ns
+from recordings.mcap_io import BusSchemas, RecordingError, RecordingWriter, View, read_recording, time_ns
+from schemas import messages as m
 from schemas.keys import Keys
-from schemas.messages import Command, Diagnostic, FieldSnapshot, Truth, encode, json_schema
+from schemas.messages import Command, Diagnostic, FieldSnapshot, Truth, encode
+from schemas.wire import json_schema, schema_bytes
 
 K = Keys()
+RUN = {"protocol": str(m.PROTOCOL), "prefix": K.prefix}  # what every recording of protocol 2 says of itself
 
 
 def truth(step: int, n: int = 3) -> Truth:
     t = 2.0 + 0.01 * step
-    return Truth(step, t, list(range(n)), [(float(i), t) for i in range(n)], [0.0] * n, [0.1] * n, 0.1)
+    return Truth(step, t, list(range(n)), [m.Vec2(float(i), t) for i in range(n)], [0.0] * n, [0.1] * n, 0.1)
 
 
 def command(step: int, i: int) -> Command:
-    return Command(step, 2.0 + 0.01 * step, i, (1.0, 0.0), 0.0, (1.0, 0.0), False, "track", (float(i), 0.0), 3.0)
+    return Command(step, 2.0 + 0.01 * step, i, m.Vec2(1.0, 0.0), 0.0,
+                   {"u": {"x": 1.0, "y": 0.0}, "saturated": False, "mode": "track", "x_hat": {"x": float(i), "y": 0.0},
+                    "k4": 3.0})
 
 
 def write_run(path, steps: int = 200, n: int = 3, chunk_size: int = 256 * 1024,
@@ -32,10 +40,11 @@ def write_run(path, steps: int = 200, n: int = 3, chunk_size: int = 256 * 1024,
     """Truth + n Commands per step; returns (topic, bytes) in the order written."""
     written = []
     with RecordingWriter(path, chunk_size=chunk_size, compression=compression) as w:
-        w.add_metadata("run", {"scenario": "test", "law": "default", "robots": str(n)})
+        w.add_metadata("run", {**RUN, "scenario": "test", "controller": "paper", "robots": str(n)})
         for k in range(steps):
             tr = truth(k, n)
-            items = [(K.truth, Truth, encode(tr))] + [(K.cmd(i), Command, encode(command(k, i))) for i in range(n)]
+            items = [(K("truth"), Truth, encode(tr))] + [(K("cmd", i=i), Command, encode(command(k, i)))
+                                                         for i in range(n)]
             for topic, kind, data in items:
                 w.add(topic, kind, data, time_ns(tr.t))
                 written.append((topic, data))
@@ -45,26 +54,36 @@ def write_run(path, steps: int = 200, n: int = 3, chunk_size: int = 256 * 1024,
 def test_round_trip_bytes_schemas_metadata(tmp_path):
     p = tmp_path / "run.mcap"
     data = encode(truth(7)) + b" "  # bytes as they crossed the bus, even with odd whitespace
+    diag = b'{ "step":7,"t":2.07,"source":"env","level":"info","event":"hello" }'  # not as msgspec would write it
     grid = json.dumps({"title": "foxglove.Grid", "type": "object"}).encode()
     with RecordingWriter(p) as w:
-        w.add(K.truth, Truth, data, time_ns(2.07), publish_time_ns=5)
-        w.add(K.diagnostics, Diagnostic, encode(Diagnostic(7, 2.07, "env", "info", "hello")), time_ns(2.07))
-        w.add_raw("/grid", "foxglove.Grid", grid, b'{"x": 1}', time_ns(2.07))
-        w.add_metadata("run", {"scenario": "paper-multi", "seed": 3})  # type: ignore[dict-item]
-        assert w.counts == {K.truth: 1, K.diagnostics: 1, "/grid": 1}
+        w.add(K("truth"), Truth, data, time_ns(2.07), publish_time_ns=5)
+        w.add(K("diagnostics"), Diagnostic, diag, time_ns(2.07))
+        w.add_view(View("/grid", "foxglove.Grid", grid, b'{"x": 1}', time_ns(2.07)))
+        w.add_metadata("run", {**RUN, "scenario": "paper-multi", "seed": 3})  # type: ignore[dict-item]
+        w.add_attachment("layout.json", "application/json", b'{"layout": 1}')
+        assert w.counts == {K("truth"): 1, K("diagnostics"): 1, "/grid": 1}
     rec = read_recording(p)
     assert not rec.truncated and rec.lost_messages == 0
-    assert list(rec) == [(K.truth, "plume.Truth", 2_070_000_000, data),
-                         (K.diagnostics, "plume.Diagnostic", 2_070_000_000, encode(rec.diagnostics()[0])),
+    assert list(rec) == [(K("truth"), "plume.Truth", 2_070_000_000, data),
+                         (K("diagnostics"), "plume.Diagnostic", 2_070_000_000, diag),
                          ("/grid", "foxglove.Grid", 2_070_000_000, b'{"x": 1}')]
-    assert rec.truth() == [truth(7)]
-    assert rec.metadata() == {"run": {"scenario": "paper-multi", "seed": "3"}}
+    assert rec.raw(K("diagnostics")) == [(2_070_000_000, diag)]  # the bytes written, unchanged
+    assert rec.diagnostics() == [Diagnostic(7, 2.07, "env", "info", "hello")]
+    assert rec.truth() == [truth(7)] and rec.truth_raw() == [(truth(7), data)]
+    assert rec.metadata() == {"run": {**RUN, "scenario": "paper-multi", "seed": "3"}}
+    assert (rec.protocol, rec.keys.prefix) == (m.PROTOCOL, "plume")
+    assert rec.attachments == [("layout.json", "application/json", b'{"layout": 1}')]
     with p.open("rb") as f:
-        summary = SeekingReader(f).get_summary()
+        reader = SeekingReader(f)
+        summary = reader.get_summary()
+        publish = {msg.log_time: msg.publish_time for _, ch, msg in reader.iter_messages() if ch.topic == K("truth")}
     assert summary is not None
+    assert publish == {2_070_000_000: 5}
     schemas = {s.name: s for s in summary.schemas.values()}
     assert schemas["plume.Truth"].encoding == "jsonschema"
-    assert schemas["plume.Truth"].data == json_schema(Truth)
+    assert schemas["plume.Truth"].data == schema_bytes(Truth)
+    assert json.loads(schemas["plume.Diagnostic"].data) == json_schema(Diagnostic)
     assert schemas["foxglove.Grid"].data == grid
     assert {c.message_encoding for c in summary.channels.values()} == {"json"}
 
@@ -73,16 +92,16 @@ def test_in_memory_stream_and_lifecycle():
     buf = io.BytesIO()
     w = RecordingWriter(buf, compression=CompressionType.NONE)
     with pytest.raises(RuntimeError):
-        w.add(K.truth, Truth, b"{}", 0)
+        w.add(K("truth"), Truth, b"{}", 0)
     w.start()
     for i in range(3):  # one schema for every robot's cmd channel
-        w.add(K.cmd(i), Command, encode(command(0, i)), 0)
+        w.add(K("cmd", i=i), Command, encode(command(0, i)), 0)
     with pytest.raises(ValueError, match=r"already carries plume\.Command"):
-        w.add(K.cmd(0), Truth, encode(truth(0)), 0)
+        w.add_view(View(K("cmd", i=0), "foxglove.Grid", b"{}", b"{}", 0))
     w.finish()
     w.finish()  # idempotent
     with pytest.raises(RuntimeError):
-        w.add(K.truth, Truth, b"{}", 0)
+        w.add(K("truth"), Truth, b"{}", 0)
     buf.seek(0)
     summary = SeekingReader(buf).get_summary()
     assert summary is not None
@@ -90,19 +109,106 @@ def test_in_memory_stream_and_lifecycle():
     assert len(summary.channels) == 3
 
 
-def test_helpers_commands_fields(tmp_path):
+def test_a_topic_never_carries_two_message_types():
+    """A channel has one schema: a message of another type on it would not validate against it."""
+    w = RecordingWriter(io.BytesIO(), compression=CompressionType.NONE).start()
+    w.add(K("cmd", i=0), Command, encode(command(0, 0)), 0)
+    with pytest.raises(ValueError, match=r"already carries plume\.Command, not plume\.Truth"):
+        w.add(K("cmd", i=0), Truth, encode(truth(0)), 0)
+
+
+def test_helpers_commands_fields_start_find_topics(tmp_path):
     p = tmp_path / "f.mcap"
-    c = bytes(range(24))  # 6 float32
+    c = np.arange(6, dtype="<f4").reshape(2, 3) / 7  # ny = 2, nx = 3
+    field = encode(FieldSnapshot(0, 2.0, 1.0, 2.0, 0.5, 0.25, 3, 2, m.pack_grid(c)))
+    start = m.Start(0, 2.0, m.PROTOCOL, [m.Member("env"), m.Member("robot-0", "paper", "plume.PaperPayload")])
     with RecordingWriter(p) as w:
-        w.add(K.field, FieldSnapshot, encode(FieldSnapshot(0, 2.0, 1.0, 2.0, 0.5, 0.25, 3, 2, c)), time_ns(2.0))
-        for i in (0, 1):
-            w.add(K.cmd(i), Command, encode(command(4, i)), time_ns(2.04))
+        w.add_metadata("run", RUN)
+        w.add(K("start"), m.Start, encode(start), time_ns(2.0))
+        w.add(K("field"), FieldSnapshot, field, time_ns(2.0))
+        for i in (1, 0):
+            w.add(K("cmd", i=i), Command, encode(command(4, i)), time_ns(2.04))
     rec = read_recording(p)
     ((t, arr, geom),) = rec.fields()
     assert (t, arr.shape, geom) == (2.0, (2, 3), (1.0, 2.0, 0.5, 0.25))
-    assert arr.tobytes() == c
+    assert arr.dtype == np.dtype("<f4") and arr.tobytes() == c.tobytes()  # lossless
     assert rec.commands() == {4: {0: command(4, 0), 1: command(4, 1)}}
-    assert rec.truth() == []
+    assert rec.find_topics("cmd") == [K("cmd", i=1), K("cmd", i=0)]  # in order of first message
+    assert rec.decoded("cmd", Command) == [command(4, 1), command(4, 0)]
+    assert rec.start() == start
+    assert rec.truth() == [] and rec.truth_topic() is None and rec.diagnostics() == []
+
+
+def test_another_prefix_is_read_from_the_metadata(tmp_path):
+    lab = Keys("lab/run-7")
+    p = tmp_path / "lab.mcap"
+    with RecordingWriter(p) as w:
+        w.add_metadata("run", {"protocol": str(m.PROTOCOL), "prefix": lab.prefix})
+        w.add(K("truth"), Truth, encode(truth(0)), 0)  # another run's traffic, on the default prefix
+        w.add(lab("truth"), Truth, encode(truth(1)), 0)
+    rec = read_recording(p)
+    assert rec.keys.prefix == "lab/run-7" and rec.find_topics("truth") == [lab("truth")]
+    assert rec.truth() == [truth(1)]
+
+
+def test_bus_schemas_give_each_robot_its_controllers_schemas():
+    tel = {"type": "object", "properties": {"error": {"type": "number"}}, "required": ["error"]}
+    pay = {"type": "object", "properties": {"x": {"type": "number"}}, "required": ["x"]}
+    s = BusSchemas(K)
+    assert s.of(K("cmd", i=2), Command) == schema_bytes(Command)  # before the Start: the message type's
+    s.start(m.Start(0, 2.0, m.PROTOCOL, [m.Member("env"), m.Member("robot-2", "mine", "Position", pay, tel)]))
+    cmd2 = json.loads(s.of(K("cmd", i=2), Command))
+    assert cmd2["title"] == "plume.Command" and cmd2["properties"]["telemetry"] == tel
+    assert json.loads(s.of(K("neighbour", i=1, j=2), m.NeighbourMsg))["properties"]["payload"] == pay  # the sender's
+    assert s.of(K("neighbour", i=2, j=1), m.NeighbourMsg) == schema_bytes(m.NeighbourMsg)  # robot 1 said nothing
+    assert s.of(K("cmd", i=1), Command) == schema_bytes(Command)
+
+
+class _TruthV1(msgspec.Struct):
+    step: int
+    t: float
+    ids: list[int]
+    x: list[tuple[float, float]]
+    theta: list[float]
+    c: list[float]
+    c0: float
+
+
+def test_a_protocol_1_recording_is_read_for_the_analysis(tmp_path):
+    """The first wire protocol: no protocol metadata, sender-named keys, vectors as [x, y], raw float32 fields."""
+    p = tmp_path / "v1.mcap"
+    grid = np.arange(6, dtype="<f4").reshape(2, 3)
+    with RecordingWriter(p) as w:
+        w.add_metadata("run", {"scenario": "paper-multi", "law": "default"})
+        for k in (1, 0):  # out of order: read back in step order
+            data = msgspec.json.encode(_TruthV1(k, 2.0 + k / 100, [1, 2], [(1.0, 2.0), (3.0, 4.0 + k)], [0.0, 0.1],
+                                                [0.1, 0.2], 0.1))
+            w.add_view(View("plume/env/truth", "plume.Truth", b"{}", data, time_ns(2.0 + k / 100)))
+        w.add_view(View("plume/robot/1/cmd", "plume.Command", b"{}", b'{"step": 0}', 0))
+        w.add_view(View("plume/env/field", "plume.FieldSnapshot", b"{}",
+                        msgspec.json.encode({"step": 0, "t": 2.0, "x0": 0.0, "y0": 0.0, "hx": 1.0, "hy": 1.0,
+                                             "nx": 3, "ny": 2, "c": grid.tobytes()}), 0))
+    rec = read_recording(p)
+    assert rec.protocol == 1
+    assert rec.truth() == [Truth(k, 2.0 + k / 100, [1, 2], [m.Vec2(1.0, 2.0), m.Vec2(3.0, 4.0 + k)], [0.0, 0.1],
+                                 [0.1, 0.2], 0.1) for k in (0, 1)]
+    assert rec.find_topics("cmd") == ["plume/robot/1/cmd"] and rec.commands() == {}  # commands of protocol 2 only
+    ((_, c, _),) = rec.fields()
+    assert np.array_equal(c, grid)
+
+
+def test_a_recording_of_an_unknown_protocol_is_refused_in_one_line(tmp_path):
+    p = tmp_path / "v9.mcap"
+    with RecordingWriter(p) as w:
+        w.add_metadata("run", {"protocol": "9"})
+    with pytest.raises(RecordingError, match="wire protocol 9") as e:
+        read_recording(p)
+    assert "\n" not in str(e.value)
+
+
+def _summary_start(blob: bytes) -> int:
+    """The offset of the summary section, from the footer record's 20 bytes just before the closing magic."""
+    return Footer.read(ReadDataStream(io.BytesIO(blob[-28:-8]))).summary_start
 
 
 def _messages_in_complete_chunks(path, cut: int) -> int:
@@ -114,7 +220,6 @@ def _messages_in_complete_chunks(path, cut: int) -> int:
         for ci in summary.chunk_indexes:
             if ci.chunk_start_offset + ci.chunk_length <= cut:
                 f.seek(ci.chunk_start_offset + 9)
-                from mcap.data_stream import ReadDataStream
                 n += sum(isinstance(r, Message) for r in breakup_chunk(Chunk.read(ReadDataStream(f))))
         return n
 
@@ -130,12 +235,15 @@ def test_truncated_file_yields_every_complete_chunk(tmp_path, fraction, compress
     q.write_bytes(blob[:cut])
     rec = read_recording(q)
     assert rec.truncated
-    assert "before its footer" in rec.problem
+    summary_start = _summary_start(blob)  # where the full file's data section ends (after its DataEnd)
+    # a cut in the data section ends before the footer; one in the summary leaves every message readable
+    assert rec.problem == ("the file ends before its footer" if cut < summary_start
+                           else "the summary section is unreadable")
     expected = _messages_in_complete_chunks(p, cut)
     assert expected > 0
-    assert [(m[0], m[3]) for m in rec] == written[:expected]
+    assert [(msg[0], msg[3]) for msg in rec] == written[:expected]
     assert 0 < rec.unread_bytes < len(blob)
-    assert rec.metadata()["run"]["scenario"] == "test"
+    assert rec.metadata()["run"]["scenario"] == "test" and rec.protocol == m.PROTOCOL
     steps = [tr.step for tr in rec.truth()]
     assert steps == list(range(len(steps)))
 
