@@ -89,6 +89,7 @@ class Keys:
 
     def __init__(self, prefix: str = DEFAULT_PREFIX) -> None:
         self.prefix = check_prefix(prefix)
+        self._seen: dict[str, tuple[str, dict[str, str]] | None] = {}  # match() of keys met before: they repeat
 
     def __call__(self, row: str, /, **fields: object) -> str:
         return f"{self.prefix}/{TABLE[row].template.format(**fields)}"
@@ -122,13 +123,20 @@ class Keys:
 
     def match(self, key: str) -> tuple[str, dict[str, str]] | None:
         """(table name, fields) of a concrete key with a message type, or None for a key that is not one."""
-        if not key.startswith(self.prefix + "/"):
-            return None
-        rest = key[len(self.prefix) + 1:]
-        for name, pat in _PATTERNS.items():
-            if (hit := pat.match(rest)) is not None:
-                return name, hit.groupdict()
-        return None
+        try:
+            return self._seen[key]
+        except KeyError:
+            pass
+        out = None
+        if key.startswith(self.prefix + "/"):
+            rest = key[len(self.prefix) + 1:]
+            for name, pat in _PATTERNS.items():
+                if (hit := pat.match(rest)) is not None:
+                    out = name, hit.groupdict()
+                    break
+        if len(self._seen) < 1_000_000:  # a flood of made-up keys must not grow it without bound
+            self._seen[key] = out
+        return out
 
     def kind_of(self, key: str) -> type | None:
         """The message type carried on a key, or None for a key that is not ours."""
