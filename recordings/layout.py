@@ -8,7 +8,6 @@
 from __future__ import annotations
 
 import json
-from importlib import resources
 from pathlib import Path
 
 from schemas.keys import DEFAULT_PREFIX, Keys
@@ -16,7 +15,9 @@ from schemas.scenario import Scenario
 
 
 def template() -> dict:
-    return json.loads(resources.files("recordings").joinpath("layout.json").read_text())
+    # beside this module, not resources.files("recordings"): a folder named recordings/ in the working directory
+    # (where runs write by default) would be found first by that name under an editable install
+    return json.loads(Path(__file__).with_name("layout.json").read_text())
 
 
 ROBOT_PLOT = "Plot!plumerobot1"

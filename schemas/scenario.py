@@ -8,7 +8,6 @@ Bad files and values raise `ScenarioError` with one line naming the field.
 from __future__ import annotations
 
 import math
-from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -246,7 +245,7 @@ def load(name_or_path: str | Path) -> Scenario:
     """Load a built-in scenario by name or a TOML file by path."""
     s = str(name_or_path)
     if s in BUILTIN:
-        data = resources.files("schemas").joinpath("scenarios", f"{s}.toml").read_bytes()
+        data = (Path(__file__).parent / "scenarios" / f"{s}.toml").read_bytes()  # not by package name: see layout.py
         return _decode(data, s)
     p = Path(s)
     if not p.exists():

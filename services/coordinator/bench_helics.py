@@ -76,7 +76,7 @@ def run(n: int, steps: int, timeout: float = 120, *, timing: str = "global",
 
         def start(name: str, *args: str) -> subprocess.Popen:
             with open(d / f"{name}.log", "wb") as log:
-                p = subprocess.Popen([sys.executable, "-m", _MODULE, *args], stdin=subprocess.DEVNULL,
+                p = subprocess.Popen([sys.executable, "-P", "-m", _MODULE, *args], stdin=subprocess.DEVNULL,
                                      stdout=log, stderr=subprocess.STDOUT, env=env)
             procs.append((name, p))
             return p

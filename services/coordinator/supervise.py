@@ -60,7 +60,7 @@ class Joined:
 
 
 def _spawn(name: str, module: str, args: list[str], log, env: dict) -> Child:
-    proc = subprocess.Popen([sys.executable, "-m", module, *args], stdin=subprocess.DEVNULL, stdout=log,
+    proc = subprocess.Popen([sys.executable, "-P", "-m", module, *args], stdin=subprocess.DEVNULL, stdout=log,
                             stderr=subprocess.STDOUT, env=env, start_new_session=True)
     return Child(name, proc)
 

@@ -53,6 +53,7 @@ def _truth(path: Path) -> list[bytes]:
 
 def test_readme_controller_runs_in_plume_sim_and_plume_up_alike(tmp_path):
     f = readme_controller(tmp_path)
+    (tmp_path / "recordings").mkdir()  # a user's output folder must not shadow the package of that name
     common = ["--scenario", "paper-multi", "--robots", "3", "--duration", "1.5", "--controller", f"{f}:Patrol"]
     sim = _run([*SIM, *common, "--out", str(tmp_path / "sim.mcap"), "-q"], 300, cwd=tmp_path)
     assert sim.returncode == 0, sim.stderr[-2000:]
