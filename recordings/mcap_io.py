@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import struct
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -401,15 +402,75 @@ def _read_complete(f: IO[bytes], path: Path) -> Recording | None:
         summary = reader.get_summary()
     except Exception:  # whatever is wrong at the end, the linear pass below copes
         return None
-    msgs: list[MessageTuple] = []
-    for schema, channel, message in reader.iter_messages(log_time_order=False):
-        msgs.append((channel.topic, schema.name if schema else "", message.log_time, message.data))
+    msgs = _chunked_messages(f, summary) if summary is not None else None
+    if msgs is None:
+        msgs = [(channel.topic, schema.name if schema else "", message.log_time, message.data)
+                for schema, channel, message in reader.iter_messages(log_time_order=False)]
     meta = [(r.name, dict(r.metadata)) for r in reader.iter_metadata()]
     files = [(a.name, a.media_type, a.data) for a in reader.iter_attachments()]
     lost = None
     if summary is not None and summary.statistics is not None:
         lost = max(0, summary.statistics.message_count - len(msgs))
     return Recording(path, msgs, meta, lost_messages=lost, attachments=files)
+
+
+_CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, record length, start, end, uncompressed size, crc, compression
+_RECORD_HEAD = struct.Struct("<BQ")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")   # channel id, sequence, log time, publish time
+_OP_MESSAGE = 0x05
+
+
+def _chunked_messages(f: IO[bytes], summary) -> list[MessageTuple] | None:  # noqa: ANN001 (mcap's Summary)
+    """Every message of a complete file in file order, read chunk by chunk from the summary's chunk index, with
+    `struct` (about 30 times faster than `SeekingReader.iter_messages`, which builds a record object per message).
+    None when the file is not laid out so (messages outside chunks, an unknown compression, a channel defined only
+    inside a chunk): then the caller reads it with the mcap reader."""
+    if summary.statistics is None or not summary.chunk_indexes:
+        return None
+    names = {sid: sch.name for sid, sch in summary.schemas.items()}
+    channels = {cid: (ch.topic, names.get(ch.schema_id, "")) for cid, ch in summary.channels.items()}
+    decompress = _decompressors()
+    out: list[MessageTuple] = []
+    head, rec, msg, op_message = _RECORD_HEAD, _RECORD_HEAD.size, _MESSAGE_HEAD, _OP_MESSAGE
+    for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+        unpack = decompress.get(index.compression)
+        if unpack is None:
+            return None
+        f.seek(index.chunk_start_offset)
+        raw = f.read(index.chunk_length)
+        *_, size, _crc, name_len = _CHUNK_HEAD.unpack_from(raw)
+        at = _CHUNK_HEAD.size + name_len
+        (records_len,) = struct.unpack_from("<Q", raw, at)
+        body = unpack(raw[at + 8: at + 8 + records_len], size)
+        pos, end = 0, len(body)
+        while pos < end:
+            op, length = head.unpack_from(body, pos)
+            pos += rec
+            if op == op_message:
+                cid, _seq, log_time, _pub = msg.unpack_from(body, pos)
+                try:
+                    topic, schema = channels[cid]
+                except KeyError:
+                    return None
+                out.append((topic, schema, log_time, body[pos + 22: pos + length]))
+            pos += length
+    if len(out) != summary.statistics.message_count:
+        return None
+    return out
+
+
+def _decompressors() -> dict[str, Callable[[bytes, int], bytes]]:
+    out: dict[str, Callable[[bytes, int], bytes]] = {"": lambda data, _size: data}
+    if importlib.util.find_spec("zstandard") is not None:
+        import zstandard  # noqa: PLC0415
+
+        d = zstandard.ZstdDecompressor()
+        out["zstd"] = lambda data, size: d.decompress(data, max_output_size=size)
+    if importlib.util.find_spec("lz4") is not None:
+        import lz4.frame  # noqa: PLC0415
+
+        out["lz4"] = lambda data, _size: lz4.frame.decompress(data)
+    return out
 
 
 class LinearPass:

@@ -310,7 +310,7 @@ def _recorder_pid(up_pid: int) -> int | None:
     for pid in processes_started_by(up_pid):
         try:
             with open(f"/proc/{pid}/cmdline", "rb") as f:
-                if f.read().split(b"\0")[1:3] == [b"-m", b"services.recorder"]:
+                if b"services.recorder" in f.read().split(b"\0")[1:4]:  # python -P -m services.recorder
                     return pid
         except OSError:
             continue

@@ -273,3 +273,33 @@ def test_bad_files_raise_one_line(tmp_path, content, message):
 def test_missing_file(tmp_path):
     with pytest.raises(RecordingError, match="no such file"):
         read_recording(tmp_path / "nope.mcap")
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE])
+def test_the_chunk_reader_gives_what_the_mcap_reader_gives(tmp_path, compression):
+    """`read_recording` walks the chunks itself (the fast path); mcap's own reader is the reference."""
+    p = tmp_path / "run.mcap"
+    write_run(p, steps=300, chunk_size=8 * 1024, compression=compression)
+    with p.open("rb") as f:
+        reader = SeekingReader(f)
+        assert len(reader.get_summary().chunk_indexes) > 5
+        expected = [(c.topic, s.name, msg.log_time, msg.data) for s, c, msg in reader.iter_messages(log_time_order=False)]
+    assert read_recording(p).messages == expected
+
+
+def test_messages_outside_chunks_are_read_by_the_mcap_reader(tmp_path):
+    """A foreign file laid out without chunks still reads completely (the chunk walker declines it)."""
+    from mcap.writer import Writer  # noqa: PLC0415
+
+    p = tmp_path / "flat.mcap"
+    data = [encode(truth(k)) for k in range(20)]
+    with p.open("wb") as f:
+        w = Writer(f, use_chunking=False)
+        w.start()
+        sid = w.register_schema("plume.Truth", "jsonschema", schema_bytes(Truth))
+        cid = w.register_channel(K("truth"), "json", sid)
+        for k, d in enumerate(data):
+            w.add_message(cid, log_time=k, data=d, publish_time=k)
+        w.add_metadata("run", RUN)
+        w.finish()
+    assert [d for _, d in read_recording(p).raw(K("truth"))] == data
