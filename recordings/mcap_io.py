@@ -420,7 +420,7 @@ _MESSAGE_HEAD = struct.Struct("<HIQQ")   # channel id, sequence, log time, publi
 _OP_MESSAGE = 0x05
 
 
-def _chunked_messages(f: IO[bytes], summary) -> list[MessageTuple] | None:  # noqa: ANN001 (mcap's Summary)
+def _chunked_messages(f: IO[bytes], summary) -> list[MessageTuple] | None:
     """Every message of a complete file in file order, read chunk by chunk from the summary's chunk index, with
     `struct` (about 30 times faster than `SeekingReader.iter_messages`, which builds a record object per message).
     None when the file is not laid out so (messages outside chunks, an unknown compression, a channel defined only

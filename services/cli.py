@@ -11,7 +11,7 @@ import logging
 import math
 import sys
 from collections.abc import Callable
-from importlib import metadata
+from datetime import datetime
 from pathlib import Path
 
 import msgspec
@@ -23,10 +23,23 @@ from services.errors import EXIT_INTERRUPTED, EXIT_USAGE, UsageError
 
 
 def version() -> str:
+    from importlib import metadata  # noqa: PLC0415 (50 ms to import: only for --version)
+
     try:
         return metadata.version("plume-cosim")
     except metadata.PackageNotFoundError:
         return "unknown (not installed)"
+
+
+class _Version(argparse.Action):
+    """--version, looked up only when asked for."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None) -> None:
+        super().__init__(option_strings, dest=dest, default=default, nargs=0,
+                         help=help or "show the version and the wire protocol, and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        parser.exit(0, f"{parser.prog} {version()} (wire protocol {PROTOCOL})\n")
 
 
 class Parser(argparse.ArgumentParser):
@@ -34,7 +47,7 @@ class Parser(argparse.ArgumentParser):
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.add_argument("--version", action="version", version=f"%(prog)s {version()} (wire protocol {PROTOCOL})")
+        self.add_argument("--version", action=_Version)
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
@@ -197,3 +210,11 @@ def quiet_loggers() -> None:
     """Libraries that log at INFO on import are kept to warnings."""
     for name in ("numba", "matplotlib"):
         logging.getLogger(name).setLevel(logging.WARNING)
+
+
+def default_out(sc: scn.Scenario, producer: str) -> Path:
+    """recordings/<scenario>-<n>robots-<controller>-<producer>-<local time>.mcap"""
+    stamp = datetime.now().astimezone().strftime("%Y%m%d-%H%M%S")
+    ctl = sc.robots.controller if not sc.robots.controllers else "mixed"
+    ctl = ctl.rsplit(":", 1)[-1].replace("/", "_")
+    return Path("recordings") / f"{sc.name}-{sc.robots.count}robots-{ctl}-{producer}-{stamp}.mcap"

@@ -28,7 +28,6 @@ import math
 import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from importlib import metadata
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol
 
@@ -179,12 +178,18 @@ def _from_file(path: str, attr: str) -> Any:
     return module
 
 
+def _entry_points():
+    from importlib import metadata  # noqa: PLC0415 (50 ms to import: not needed for the built-ins)
+
+    return metadata.entry_points(group=ENTRY_POINTS)
+
+
 def _target(name: str) -> Any:
     """The object a controller name points to."""
     name = ALIASES.get(name, name)
     ref = BUILTIN.get(name)
     if ref is None:
-        eps = metadata.entry_points(group=ENTRY_POINTS)
+        eps = _entry_points()
         hit = [ep for ep in eps if ep.name == name]
         if hit:
             try:
@@ -194,7 +199,7 @@ def _target(name: str) -> Any:
         ref = name
     mod, colon, attr = ref.rpartition(":")
     if not colon or not mod or not attr:
-        known = ", ".join([*BUILTIN, *sorted(ep.name for ep in metadata.entry_points(group=ENTRY_POINTS))])
+        known = ", ".join([*BUILTIN, *sorted(ep.name for ep in _entry_points())])
         raise ControllerError(f"controller {name!r}: not a built-in or installed one ({known}), nor "
                               "path/to/file.py:Class or module:Class")
     if mod.endswith(".py") or "/" in mod:

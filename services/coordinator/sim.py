@@ -19,7 +19,6 @@ import sys
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime
 from pathlib import Path
 from typing import Protocol
 
@@ -32,7 +31,7 @@ from schemas.keys import Keys
 from schemas.scenario import Scenario, with_overrides
 from services.agent.controller import ControllerError, Spec
 from services.agent.robot import ControllerFailed, make_robots
-from services.cli import Parser, add_scenario_args, guarded, scenario_from_args
+from services.cli import Parser, add_scenario_args, default_out, guarded, scenario_from_args
 from services.environment.world import World
 from services.errors import EXIT_FAILED, UsageError
 
@@ -163,14 +162,6 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
     for o in watchers:
         o.finish(reason, ok)
     return Run(sc, k, ok, reason, time.perf_counter() - t0, collector, counted[0], [] if ok else [reason])
-
-
-def default_out(sc: Scenario, producer: str) -> Path:
-    """recordings/<scenario>-<n>robots-<controller>-<producer>-<local time>.mcap"""
-    stamp = datetime.now().astimezone().strftime("%Y%m%d-%H%M%S")
-    ctl = sc.robots.controller if not sc.robots.controllers else "mixed"
-    ctl = ctl.rsplit(":", 1)[-1].replace("/", "_")
-    return Path("recordings") / f"{sc.name}-{sc.robots.count}robots-{ctl}-{producer}-{stamp}.mcap"
 
 
 def main(argv: list[str] | None = None) -> int:

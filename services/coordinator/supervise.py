@@ -23,6 +23,7 @@ import msgspec
 
 from schemas.keys import Keys
 from schemas.scenario import Scenario
+from services.coordinator.launcher import Forked, Launcher
 
 CHILD_EXIT_WAIT_S = 20.0
 # Every participant computes on one thread: with a process per robot the cores are already shared, and BLAS threads
@@ -35,7 +36,7 @@ LIST_AGENTS_UP_TO = 6  # robots to run elsewhere: one line each up to this many,
 @dataclass
 class Child:
     name: str
-    proc: subprocess.Popen
+    proc: subprocess.Popen | Forked
 
 
 class Joined:
@@ -97,10 +98,17 @@ def start_children(sc: Scenario, endpoint: str, prefix: str, out: Path, log, ext
     def joining() -> int:
         return sum(k.proc.poll() is None and not joined.has(k.name) for k in kids[first:])  # type: ignore[union-attr]
 
-    for i in range(1, sc.robots.count + 1 if agents else 1):
-        while joined is not None and coordinator.proc.poll() is None and joining() >= JOIN_WINDOW:
-            time.sleep(0.02)
-        kids.append(_spawn(f"robot-{i}", "services.agent", ["--id", str(i), *bus(f"robot-{i}")], log, env))
+    if not agents:
+        return kids
+    launcher = Launcher({**env, "SPT_NOENV": "1"}, log)  # the robots, forked from one process (launcher.py)
+    kids.append(Child("launcher", launcher.proc))
+    try:
+        for i in range(1, sc.robots.count + 1):
+            while joined is not None and coordinator.proc.poll() is None and joining() >= JOIN_WINDOW:
+                time.sleep(0.02)
+            kids.append(Child(f"robot-{i}", launcher.spawn(f"robot-{i}", ["--id", str(i), *bus(f"robot-{i}")])))
+    finally:
+        launcher.done()
     return kids
 
 

@@ -25,7 +25,15 @@ import msgspec
 from schemas import messages as m
 from schemas.keys import Keys
 from schemas.scenario import Scenario, with_overrides
-from services.cli import Parser, add_scenario_args, guarded, positive_float, positive_int, scenario_from_args
+from services.cli import (
+    Parser,
+    add_scenario_args,
+    default_out,
+    guarded,
+    positive_float,
+    positive_int,
+    scenario_from_args,
+)
 from services.coordinator.faults import Injector, check_targets, parse_fault
 from services.coordinator.supervise import (
     Child,
@@ -240,7 +248,6 @@ def _endpoint(listen: str | None) -> str:
 
 def up(a) -> int:
     from services import acl  # noqa: PLC0415
-    from services.coordinator.sim import default_out  # noqa: PLC0415
     from services.coordinator.summary import complete, expected_participants, print_summary, read, summarise, to_json  # noqa: PLC0415
 
     name = a.scenario or ("paper-single" if a.robots == 1 else "paper-multi")

@@ -9,8 +9,10 @@ clients that offer only `foxglove.websocket.v1` are refused at the handshake.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import TYPE_CHECKING
 
-from recordings.mcap_io import View
+if TYPE_CHECKING:
+    from recordings.mcap_io import View
 
 DEFAULT_PORT = 8765  # Foxglove's default
 

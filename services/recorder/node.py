@@ -5,8 +5,9 @@ thread) and writes each sample on the channel of its key with the exact schema o
 (`recordings.observers.McapObserver`): log time is the simulation time of the message's step; publish time is
 the same, or in a real-time run (`clock.real_time` > 0, hardware in the loop) the wall clock when it arrived. A
 payload that does not decode as its key's type is still recorded, on the `<prefix>/rejected` channel with the
-key and the reason, so the file keeps all traffic and every channel validates against its schema. After each sample come the views it completes, in the file and, with a port, on
-a live Foxglove WebSocket (`services.recorder.live`): the same views. After Stop, the recorder waits until
+key and the reason, so the file keeps all traffic and every channel validates against its schema. After each
+sample come the views it completes, in the file and, with a port, on a live Foxglove WebSocket
+(`services.recorder.live`): the same views. After Stop, the recorder waits until
 every participant still running has sent its Stats (its last message), then finishes the file.
 
 It never loses a message: its inbox holds `INBOX_SAMPLES` samples and, past that, zenoh waits for it (the run

@@ -50,7 +50,7 @@ def test_distributed_run_equals_the_reference(tmp_path, robots, scenario, durati
     try:
         counted = 0
         while p.poll() is None:  # while it runs: exactly one OS process per robot
-            agents = [pid for pid in processes_started_by(p.pid) if b"services.agent" in _cmdline(pid)]
+            agents = [pid for pid in processes_started_by(p.pid) if _cmdline(pid).startswith(b"plume-agent --id")]
             counted = max(counted, len(agents))
             time.sleep(0.2)
         assert counted == robots
@@ -105,7 +105,7 @@ def test_children_leave_when_plume_up_is_killed(tmp_path):
             time.sleep(0.2)
         time.sleep(0.5)
         kids = processes_started_by(p.pid)
-        assert len(kids) == 5
+        assert len(kids) == 6  # recorder, coordinator, environment, the robots' launcher, 2 robots
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
         end = time.monotonic() + 15

@@ -283,13 +283,14 @@ def test_the_chunk_reader_gives_what_the_mcap_reader_gives(tmp_path, compression
     with p.open("rb") as f:
         reader = SeekingReader(f)
         assert len(reader.get_summary().chunk_indexes) > 5
-        expected = [(c.topic, s.name, msg.log_time, msg.data) for s, c, msg in reader.iter_messages(log_time_order=False)]
+        expected = [(c.topic, s.name, msg.log_time, msg.data)
+                    for s, c, msg in reader.iter_messages(log_time_order=False)]
     assert read_recording(p).messages == expected
 
 
 def test_messages_outside_chunks_are_read_by_the_mcap_reader(tmp_path):
     """A foreign file laid out without chunks still reads completely (the chunk walker declines it)."""
-    from mcap.writer import Writer  # noqa: PLC0415
+    from mcap.writer import Writer
 
     p = tmp_path / "flat.mcap"
     data = [encode(truth(k)) for k in range(20)]
