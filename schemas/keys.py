@@ -101,9 +101,11 @@ class Keys:
             fields.setdefault(f, "*")
         return f"{self.prefix}/{template.format(**fields)}"
 
-    def inbox(self, who: str, i: int | None = None) -> str:
-        """What a process subscribes to for its steps: ``env/in/**``, ``clock/in/**``, ``robot/3/in/**``."""
-        return f"{self.prefix}/{who if i is None else f'{who}/{i}'}/in/**"
+    def inbox(self, who: str, i: int | None = None, deep: bool = True) -> str:
+        """What a process subscribes to for its steps: ``env/in/**``, ``clock/in/**``, ``robot/3/in/**``;
+        with deep=False only the keys right under it (``robot/3/in/*``: its sensors and its wake-up call, not
+        ``robot/3/in/from/j``)."""
+        return f"{self.prefix}/{who if i is None else f'{who}/{i}'}/in/{'**' if deep else '*'}"
 
     def wake(self, who: str, i: int | None = None) -> str:
         """A key inside the inbox that only the process itself puts on (session-local): its wake-up call."""

@@ -181,6 +181,8 @@ class Node:
         self._keep: list[object] = []
         self._events: collections.deque[tuple[str, bytes]] = collections.deque()
         self._inbox = None
+        self._quiet = None
+        self._held = None
         self._wake_key = ""
         self._wake_pub = None
         self._timer: _Timer | None = None
@@ -195,7 +197,7 @@ class Node:
         if self.session is not None:
             self._wake_pub = None
             self._keep.clear()
-            self._inbox = None
+            self._inbox = self._quiet = self._held = None
             self.session.close()
             self.session = None
 
@@ -211,10 +213,16 @@ class Node:
         self.publisher(key, schema).put(data)
 
     # -- receiving -------------------------------------------------------------------------------------
-    def listen(self, inbox: str, wake: str, capacity: int = INBOX_CAPACITY) -> None:
-        """Declare the process's one step-traffic subscriber on `inbox`; `wake` is a key inside it. Past
-        `capacity` waiting samples, zenoh stops reading this process's link until it catches up."""
+    def listen(self, inbox: str, wake: str, capacity: int = INBOX_CAPACITY, quiet: str | None = None) -> None:
+        """Declare the process's step-traffic subscriber on `inbox`; `wake` is a key inside it. Past `capacity`
+        waiting samples, zenoh stops reading this process's link until it catches up.
+
+        `quiet`: keys (outside `inbox`) whose samples wake nobody: `recv` hands them out whenever it runs, before
+        the sample that woke it. A robot's neighbours' messages come so: they precede the sensors of the step
+        that needs them (README, "Lock-step"), and the robot wakes once per step instead of three times."""
         self._inbox = self.session.declare_subscriber(inbox, zenoh.handlers.FifoChannel(capacity))
+        if quiet is not None:
+            self._quiet = self.session.declare_subscriber(quiet, zenoh.handlers.FifoChannel(capacity))
         self._wake_key = wake
         self._wake_pub = self.session.declare_publisher(wake, allowed_destination=zenoh.Locality.SESSION_LOCAL)
         self._timer = _Timer(self._wake)
@@ -234,20 +242,35 @@ class Node:
         self._events.append((key, data))
         self._wake()
 
-    def recv(self, timeout: float | None = None) -> tuple[str, bytes] | None:
+    def recv(self, timeout: float | None = None, linger: float = 0.0) -> tuple[str, bytes] | None:
         """The next sample or event (key, payload); None when `timeout` seconds pass without one. Samples that have
-        arrived come before events posted later (a Stop already received before the coordinator's token goes)."""
+        arrived come before events posted later (a Stop already received before the coordinator's token goes).
+
+        `linger`: when nothing is waiting, sleep this long before blocking, so that what arrives meanwhile is
+        taken in one wake-up (for a process that needs no low latency, like the recorder: a wake-up with a cold
+        cache costs several times the message it brings)."""
         deadline = math.inf if timeout is None else time.monotonic() + timeout
         if self._timer is not None and timeout is not None:
             self._timer.arm(deadline)
         if self._inbox is None:
             raise RuntimeError("Node.recv before Node.listen")
         while True:
-            s = self._inbox.try_recv()  # what has arrived comes before the events posted since
+            if self._quiet is not None and (q := self._quiet.try_recv()) is not None:
+                key = str(q.key_expr)
+                self.counts.received[key] += 1
+                return key, q.payload.to_bytes()
+            s, self._held = self._held or self._inbox.try_recv(), None  # arrived before the events posted since
             if s is None:
                 if self._events:
                     return self._events.popleft()
-                s = self._inbox.recv()
+                if linger > 0.0:
+                    time.sleep(max(0.0, min(linger, deadline - time.monotonic())))
+                    s = self._inbox.try_recv()
+                if s is None:
+                    s = self._inbox.recv()
+                    if self._quiet is not None:  # what reached the quiet inbox meanwhile goes first
+                        self._held = s
+                        continue
             key = str(s.key_expr)
             if key == self._wake_key:
                 if not self._events and time.monotonic() >= deadline:

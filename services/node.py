@@ -31,6 +31,7 @@ from services.errors import ProtocolError, UsageError
 
 log = logging.getLogger(__name__)
 
+NEIGHBOUR_POLL_S = 0.002  # a robot with its sensors in looks this often for a neighbour's message still to come
 WAIT_LOG_S = 2.0          # a participant waiting this long for its step's inputs says what it waits for
 MAX_LINES_PER_KEY = 3     # a flood of garbage on one key is logged a few times, then only counted
 FLUSH_S = 30.0            # after the last message: how long to wait for the round trip that shows the router has it

@@ -12,6 +12,8 @@ the robot, the step and the error; the coordinator then heals the chain over it 
 
 from __future__ import annotations
 
+import time
+
 import msgspec
 
 from schemas import messages as m
@@ -21,7 +23,7 @@ from services.agent.controller import Spec, load
 from services.agent.robot import ControllerFailed, Robot
 from services.bus import BusParams, Node
 from services.errors import EXIT_FAILED
-from services.node import WAIT_LOG_S, Reporter, handle_signals, join, serve_forever, watch_coordinator
+from services.node import NEIGHBOUR_POLL_S, WAIT_LOG_S, Reporter, handle_signals, join, serve_forever, watch_coordinator
 
 
 class Mailbox:
@@ -85,6 +87,7 @@ class RobotNode:
         self.rid = robot.robot_id
         self.box, self.k, self.epoch = Mailbox(sc.domain, sc.robots.count), 0, 0
         self.fault: str | None = None
+        self._polling = (-1, 0.0)  # (step, since when) of a wait for a neighbour's message (timeout, idle)
         self.cmd_pub = node.publisher(keys("cmd", i=self.rid), m.schema_name(m.Command))
         for j in robot.neighbours:
             self._neighbour_pub(j)
@@ -96,9 +99,18 @@ class RobotNode:
         return self.k, self.sc.clock.t_deploy + self.k * self.sc.clock.dt
 
     def timeout(self) -> float:
-        return WAIT_LOG_S
+        # the sensors are in and a neighbour's message is not: it comes on the quiet inbox, which wakes nobody
+        # (it came first on one router; through several it may not): look again soon
+        return NEIGHBOUR_POLL_S if self.k in self.box.sensors else WAIT_LOG_S
 
     def idle(self) -> None:
+        if self.k in self.box.sensors:  # looking again for a neighbour's message: say so every WAIT_LOG_S
+            now = time.monotonic()
+            if self._polling[0] != self.k:
+                self._polling = (self.k, now)
+            if now - self._polling[1] < WAIT_LOG_S:
+                return
+            self._polling = (self.k, now)
         if self.k < self.sc.clock.steps:
             self.rep.log.info("step %d: waiting for %s", self.k, ", ".join(self.box.missing(self.k, self.robot,
                                                                                             self.epoch)))
@@ -165,7 +177,7 @@ def run(sc: Scenario | None, rid: int, params: BusParams, prefix: str = "plume",
         join(node, keys, hello(name, spec), wait)
         rep = Reporter(node, keys, name)
         part = RobotNode(sc, robot, node, keys, rep)
-        node.listen(keys.inbox("robot", rid), keys.wake("robot", rid))
+        node.listen(keys.inbox("robot", rid, deep=False), keys.wake("robot", rid), quiet=keys.any("neighbour", i=rid))
         for k in ("topology", "stop"):
             node.subscribe(keys(k))
         watch_coordinator(node, keys)

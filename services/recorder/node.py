@@ -42,6 +42,7 @@ STATS_WAIT_S = 10.0       # after the Stop: how long the participants' last Stat
 STATS_WAIT_PER_ROBOT_S = 0.1  # ... this per robot (300 robots leaving at once on 2 cores take a while) ...
 STATS_QUIET_S = 5.0       # ... and as long as Stats keep arriving, until this long passes without one
 LOST_WAIT_S = 2.0         # after the coordinator is lost: how long the others' Stats may take to arrive
+LINGER_S = 0.004          # an empty inbox: wait this long before blocking, to take what comes in one wake-up
 INBOX_SAMPLES = 250_000   # the recorder's inbox: about 2000 steps of a 30-robot run before the run waits for it
 
 
@@ -190,7 +191,7 @@ def _record(node: Node, keys: Keys, rec: Recorder, rep: Reporter, end: Ending, w
                 rep.log.warning("no Stats from %s within %.0f s of the stop (each participant sends them last)",
                                 ", ".join(sorted(end.missing)), now - (end.stopped_at or now))
             return 0
-        ev = node.recv(min(rec.next_flush_in(now), end.left(now)))
+        ev = node.recv(min(rec.next_flush_in(now), end.left(now)), linger=LINGER_S)
         msg = None
         if ev is not None:
             key, data = ev
