@@ -5,6 +5,7 @@
   plume-bench bus --robots 10,30 --acl   ... and the same run again with access control, side by side
   plume-bench memory --robots 30,100     PSS per process by role during a run
   plume-bench errors --robots 5,10,30    the paper's errors at the end of the run against N
+  plume-bench versus --baseline DIR      plume-up and plume-sim wall times against another installation's, in turn
 """
 
 from __future__ import annotations
@@ -215,6 +216,71 @@ def acl_columns(n: int, a: argparse.Namespace, workdir: Path, first: tuple) -> s
     return f" | {rp:>21.1f} {ra:>6.1f} {ra / rp:>9.2f} | {cp:.2f}, {ca:.2f}"
 
 
+VERSUS_RUNS = {  # name: the command line after the program (the issue's checks), --out added
+    "sim": ["plume-sim", "--scenario", "paper-multi", "--quiet"],
+    "up30": ["plume-up", "--robots", "30", "--no-progress"],
+    "up100": ["plume-up", "--robots", "100", "--no-progress"],
+    "cold30": ["plume-up", "--robots", "30", "--no-progress"],  # with an empty flow cache: time to the first Tick
+}
+
+
+def _first_tick_ns(path: Path) -> int | None:
+    """Wall-clock time (log time, ns) of the first Tick in a recording, read with mcap's own reader (any version)."""
+    from mcap.reader import make_reader  # noqa: PLC0415
+
+    with path.open("rb") as f:
+        for schema, _, message in make_reader(f).iter_messages(log_time_order=True):
+            if schema is not None and schema.name.endswith("Tick"):
+                return message.log_time
+    return None
+
+
+def _timed(argv: list[str], env: dict[str, str], cwd: Path) -> tuple[float, float | None]:
+    """(wall seconds, seconds from start to the first Tick) of one run; a failed run is a usage error."""
+    import subprocess  # noqa: PLC0415
+
+    out = cwd / f"run-{time.monotonic_ns()}.mcap"
+    t0_ns, t0 = time.time_ns(), time.monotonic()
+    done = subprocess.run([*argv, "--out", str(out)], env=env, cwd=cwd, capture_output=True, text=True)
+    wall = time.monotonic() - t0
+    if done.returncode != 0:
+        raise UsageError(f"{' '.join(argv)} exited {done.returncode}: {done.stderr.strip().splitlines()[-1:]}")
+    tick = _first_tick_ns(out)
+    out.unlink()
+    return wall, None if tick is None else (tick - t0_ns) / 1e9
+
+
+def versus(a: argparse.Namespace) -> int:
+    """The issue's wall-time checks, this installation against `a.baseline` (another one's bin directory, e.g. a
+    worktree of an older commit with its own venv), run in turn so that drift on a shared machine hits both alike;
+    each with its own warm flow cache, but cold30, which starts from an empty one."""
+    ours = Path(sys.executable).parent
+    for d in (a.baseline, ours):
+        if not (d / "plume-up").exists():
+            raise UsageError(f"{d} holds no plume-up: give --baseline the bin directory of an installation")
+    print(f"plume-bench versus: ours {ours} against {a.baseline}; wall seconds, median of {a.repeat}; "
+          "cold30: seconds from start to the first step with an empty flow cache")
+    print(f"{'run':>6} {'baseline s':>11} {'ours s':>8} {'ours/baseline':>14}   command")
+    with tempfile.TemporaryDirectory(prefix="plume-versus-") as tmp:
+        root = Path(tmp)
+        warm = {d: root / f"cache-{i}" for i, d in enumerate((a.baseline, ours))}
+        for d, cache in warm.items():  # warm each cache (the flow) outside the timing
+            _timed([str(d / "plume-sim"), "--scenario", "paper-multi", "--quiet", "--duration", "0.1"],
+                   {**os.environ, "PLUME_CACHE_DIR": str(cache)}, root)
+        for name in a.runs:
+            argv = VERSUS_RUNS[name]
+            times: dict[Path, list[float]] = {a.baseline: [], ours: []}
+            for _ in range(a.repeat):
+                for d in (a.baseline, ours):
+                    cache = root / f"cold-{time.monotonic_ns()}" if name == "cold30" else warm[d]
+                    wall, first = _timed([str(d / argv[0]), *argv[1:]],
+                                         {**os.environ, "PLUME_CACHE_DIR": str(cache)}, root)
+                    times[d].append(first if name == "cold30" and first is not None else wall)
+            b, o = _median(times[a.baseline]), _median(times[ours])
+            print(f"{name:>6} {b:>11.1f} {o:>8.1f} {o / b:>14.2f}   {' '.join(argv)}", flush=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = Parser(prog="plume-bench", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="what", required=True)
@@ -238,6 +304,12 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--plot", type=Path, default=None, metavar="FILE.png", help="also draw both errors against N")
     e.add_argument("--controller", action="append", default=[], metavar="NAME",
                    help="also run this controller beside the default paper one (repeatable), e.g. --controller arc")
+    v = sub.add_parser("versus", help="plume-up and plume-sim wall times against another installation's")
+    v.add_argument("--baseline", type=Path, required=True, metavar="BIN_DIR",
+                   help="the bin directory of the installation to compare with (its plume-up, plume-sim)")
+    v.add_argument("--runs", type=lambda s: s.split(","), default=list(VERSUS_RUNS),
+                   help=f"comma-separated, of {','.join(VERSUS_RUNS)} (default all)")
+    v.add_argument("--repeat", type=positive_int, default=1, help="runs of each, alternating (default 1)")
     args = sys.argv[1:] if argv is None else argv
     if args[:1] == ["field"]:
         from services.environment.bench_field import main as field  # noqa: PLC0415
@@ -253,6 +325,10 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if a.what == "memory":
             return memory(a)
+        if a.what == "versus":
+            if unknown := set(a.runs) - set(VERSUS_RUNS):
+                raise UsageError(f"unknown run {', '.join(sorted(unknown))}: choose from {', '.join(VERSUS_RUNS)}")
+            return versus(a)
         if a.what != "bus":
             raise UsageError(f"unknown benchmark {a.what}")
         return bus(a)
