@@ -6,13 +6,16 @@
   indices as numpy arrays without a file round trip (`Collector.recording()` feeds `recordings.analyze`).
 
 The in-process run (`services.coordinator.sim.simulate`) drives them directly; the recorder process drives the
-same writer with what it receives from the bus.
+same writer with what it receives from the bus. `InChildProcess` runs an observer in a child process (plume-sim
+writes its MCAP file so, on the second core, beside the run).
 """
 
 from __future__ import annotations
 
 import contextlib
+import multiprocessing
 import os
+import pickle
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -138,3 +141,104 @@ class Collector:
 
     def recording(self) -> Recording:
         return Recording(None, list(self.messages), list(self.meta))
+
+
+class InChildProcess:
+    """An observer (the MCAP writer) run in a child process forked from this one, so that writing, compressing
+    and the views take the second core while the run goes on: it gets the messages' bytes in batches over a pipe
+    and decodes them itself (the run's own decoded messages are not sent). The file it writes is the one the
+    observer would write in this process, byte for byte (a test). If the child fails (a disk error), the next
+    `handle` or `finish` raises OSError with its error; if this process dies, the child sees the pipe close and
+    finishes the file with what it has."""
+
+    BATCH = 512  # messages per send (a 30-robot step is about 120)
+
+    def __init__(self, observer: McapObserver) -> None:
+        self.path = observer.path
+        ctx = multiprocessing.get_context("fork")  # before any thread of the run exists; nothing to import again
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(observer, child, self._conn), name="plume-writer",
+                                 daemon=True)
+        self._proc.start()
+        child.close()
+        self._batch: list[tuple[str, type, bytes]] = []
+
+    def _send(self, item: tuple) -> None:
+        try:
+            self._conn.send_bytes(pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL))
+        except (BrokenPipeError, ConnectionResetError):
+            raise OSError(f"the writer of {self.path} failed: {self._reply()}") from None
+
+    def _reply(self) -> str:
+        self._proc.join(30.0)
+        with contextlib.suppress(EOFError, OSError):
+            if self._conn.poll(0):
+                return self._conn.recv()
+        return f"it exited with {self._proc.exitcode}"
+
+    def start(self, sc: Scenario, members: Sequence[m.Member] = ()) -> None:
+        self._send(("start", sc, list(members)))
+
+    def handle(self, key: str, kind: type, data: bytes, msg: msgspec.Struct) -> None:
+        self._batch.append((key, kind, data))
+        if len(self._batch) >= self.BATCH:
+            self._send(("batch", self._batch))
+            self._batch = []
+
+    def _end(self, item: tuple) -> None:
+        if self._batch:
+            self._send(("batch", self._batch))
+            self._batch = []
+        self._send(item)
+        self._conn.send_bytes(b"")  # the end: the child replies "" when the file is closed
+        error = self._reply()
+        self._conn.close()
+        if error:
+            raise OSError(f"the writer of {self.path} failed: {error}")
+
+    def finish(self, reason: str = "", ok: bool = True) -> None:
+        self._end(("finish", reason, ok))
+
+    def abandon(self) -> None:
+        with contextlib.suppress(OSError):
+            self._end(("abandon",))
+
+
+def _serve(observer: McapObserver, conn, parents_end) -> None:
+    """The child: feed `observer` what comes on `conn` until the end (or the parent is gone: then finish)."""
+    import signal  # noqa: PLC0415
+
+    parents_end.close()  # else the pipe never closes when the parent dies
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the run's to handle: it then finishes the file
+    ended = False
+    try:
+        while True:
+            try:
+                raw = conn.recv_bytes()
+            except EOFError:  # the run's process died: close the file on what it has
+                if not ended:
+                    observer.finish("the run ended without finishing the recording", False)
+                return
+            if not raw:
+                conn.send("")
+                return
+            item = pickle.loads(raw)
+            if item[0] == "batch":
+                for key, kind, data in item[1]:
+                    observer.handle(key, kind, data, m.decoder(kind).decode(data))
+            elif item[0] == "start":
+                observer.start(item[1], item[2])
+            elif item[0] == "finish":
+                ended = True
+                observer.finish(item[1], item[2])
+            elif item[0] == "abandon":
+                ended = True
+                observer.abandon()
+    except Exception as e:  # noqa: BLE001  (a disk error, anything: the parent gets it as a line)
+        with contextlib.suppress(OSError):
+            conn.send(f"{type(e).__name__}: {e}")
+        if not ended:  # close what can be closed (the chunks written so far are readable in any case)
+            with contextlib.suppress(Exception):
+                observer.finish(f"the recording failed: {e}", False)
+        raise SystemExit(1) from None

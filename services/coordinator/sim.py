@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import sys
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -131,8 +132,14 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
     put(keys("start"), m.Start, m.Start(step=0, t=world.step_time(0), protocol=m.PROTOCOL, members=members))
     steps, k, ok, reason = sc.clock.steps, 0, True, "all steps done"
     inbox: dict[int, dict[int, m.NeighbourMsg]] = {i: {} for i in world.ids}
+    # the field does not depend on the robots: step k -> k + 1 of the field runs on a thread (its kernel drops
+    # the GIL) while the robots compute step k; it is joined before the field is read again
+    field_thread = ThreadPoolExecutor(1, thread_name_prefix="plume-field")
+    advancing: Future | None = None
     try:
         for k in range(steps + 1):
+            if advancing is not None:
+                advancing.result()
             truth, sensors = world.observe(k)
             put(keys("truth"), m.Truth, truth)
             if world.field_due(k) or k == steps:
@@ -141,6 +148,7 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
                 put(keys("flow"), m.FlowSnapshot, world.flow_snapshot(k))
             if k == steps:
                 break
+            advancing = field_thread.submit(world.advance)
             nxt: dict[int, dict[int, m.NeighbourMsg]] = {i: {} for i in world.ids}
             cmds = []
             for reading in sensors:
@@ -151,13 +159,14 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
                     nxt[o.receiver][o.sender] = put(keys("neighbour", i=o.receiver, j=o.sender), m.NeighbourMsg, o)
                 cmds.append(put(keys("cmd", i=s.id), m.Command, cmd))
             world.apply(cmds)
-            world.advance()
             inbox = nxt
     except ControllerFailed as e:
         ok, reason = False, str(e)
         put(keys("diagnostics"), m.Diagnostic, m.Diagnostic(step=k, t=world.step_time(k), source="plume-sim",
                                                              level="error", event="controller failed",
                                                              detail=reason))
+    finally:
+        field_thread.shutdown(wait=True)
     put(keys("stop"), m.Stop, m.Stop(step=k, t=world.step_time(k), reason=reason, ok=ok))
     for o in watchers:
         o.finish(reason, ok)
@@ -173,13 +182,13 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
 
     def body() -> int:
-        from recordings.observers import McapObserver  # noqa: PLC0415
+        from recordings.observers import InChildProcess, McapObserver  # noqa: PLC0415
 
         sc = scenario_from_args(a)
         out = a.out or default_out(sc, "sim")
         command = ["plume-sim", *(argv if argv is not None else sys.argv[1:])]
         try:
-            writer = McapObserver(out, producer="plume-sim", command=command)
+            writer = InChildProcess(McapObserver(out, producer="plume-sim", command=command))
         except OSError as e:
             raise UsageError(f"cannot write the recording {out}: {e.strerror or e}") from None
         try:
@@ -187,6 +196,9 @@ def main(argv: list[str] | None = None) -> int:
         except ControllerError as e:
             writer.abandon()
             raise UsageError(str(e)) from None
+        except BaseException as e:  # a bug or Ctrl-C: what has been recorded is kept, the file finished
+            writer.finish(f"plume-sim stopped: {type(e).__name__}", False)
+            raise
         if not r.ok:
             print(f"plume-sim: {r.reason}; recording finished in {out}", file=sys.stderr)
             return EXIT_FAILED

@@ -3,9 +3,10 @@
 One `World` is the single owner of the truth in a run. Each step k (time t_k = t_deploy + k dt):
   1. `observe(k)`  -> the ground truth of step k and every robot's own sensors (Assumption 1);
   2. `apply(cmds)` -> integrates the kinematics (2) with the body-frame commands tau of step k, in robot order;
-  3. `advance()`   -> moves the flow and the concentration (1) on by dt.
+  3. `advance()`   -> moves the flow and the concentration (1) on by dt, and prepares the sensors' spline of the
+     new field (the costly part of observing it).
 The field does not depend on the robots, so 2 and 3 commute: the field server advances the field while the
-robots compute, plume-sim applies first; both give the same bits. The in-process reference (`plume-sim`) and
+robots compute, plume-sim does it on a thread meanwhile (the kernels drop the GIL); both give the same bits. The in-process reference (`plume-sim`) and
 the field server (`plume-env`) call exactly these.
 """
 
@@ -63,6 +64,7 @@ class World:
         self.theta = np.full(n, math.radians(sc.robots.deploy.heading))
         self.v_max = sc.robots.control.v_max
         self.clamped = 0  # commands the world had to cap at v_max (the agent should have)
+        self._sampler: tuple[int, FieldSampler] | None = None
         self.spin_up()
 
     @property
@@ -76,13 +78,16 @@ class World:
     def spin_up(self) -> None:
         """The sources act from t = 0; robots arrive at t_deploy."""
         while self.field_steps < self.deploy_steps:
-            self.advance()
+            self._advance_field()
 
     def step_time(self, k: int) -> float:
         return self.sc.clock.t_deploy + k * self.dt
 
     def sampler(self) -> FieldSampler:
-        return FieldSampler(self.grid, self.c, self.flow.velocity())
+        """The sensors' interpolant of the field as it is now (made once per field step)."""
+        if self._sampler is None or self._sampler[0] != self.field_steps:
+            self._sampler = (self.field_steps, FieldSampler(self.grid, self.c, self.flow.velocity()))
+        return self._sampler[1]
 
     def observe(self, k: int) -> tuple[Truth, list[Sensors]]:
         """Ground truth and sensor readings of step k (robots in id order)."""
@@ -129,6 +134,11 @@ class World:
         self.robot_steps += 1
 
     def advance(self) -> None:
+        self._advance_field()
+        if self.ids:
+            self.sampler()
+
+    def _advance_field(self) -> None:
         self.c = self.transport.step(self.c, self.flow.velocity(), self.dt)
         self.flow.advance(self.dt)
         self.field_steps += 1

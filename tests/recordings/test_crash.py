@@ -51,7 +51,7 @@ class FakeNode:
         self.sent: list[tuple[str, bytes]] = []
         self.counts = Counts()
 
-    def recv(self, timeout: float | None = None) -> tuple[str, bytes] | None:
+    def recv(self, timeout: float | None = None, linger: float = 0.0) -> tuple[str, bytes] | None:
         return self.events.popleft() if self.events else None
 
     def put(self, key: str, data: bytes, schema: str | None = None) -> None:

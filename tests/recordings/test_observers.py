@@ -1,0 +1,72 @@
+"""The MCAP writer run in a child process (plume-sim's) writes what it writes in the run's own process."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+
+from recordings.mcap_io import read_recording
+from recordings.observers import InChildProcess, McapObserver
+from schemas import scenario as scn
+from services.coordinator.sim import simulate
+
+
+def _short():
+    sc = scn.load("paper-multi")
+    return scn.with_overrides(sc, robots=5, t_end=sc.clock.t_deploy + 0.5)
+
+
+def _contents(path):
+    rec = read_recording(path)
+    meta = {k: v for k, v in rec.metadata().items() if k != "run"}  # "run" holds the wall-clock start
+    return rec.messages, meta, sorted(rec.attachments)
+
+
+def test_the_child_writes_the_same_recording(tmp_path):
+    sc = _short()
+    here, there = tmp_path / "here.mcap", tmp_path / "there.mcap"
+    simulate(sc, observers=[McapObserver(here, producer="plume-sim")], collect=False)
+    run = simulate(sc, observers=[InChildProcess(McapObserver(there, producer="plume-sim"))], collect=False)
+    assert run.ok
+    a, b = _contents(here), _contents(there)
+    assert len(a[0]) > run.messages > 1000, "every bus message, and the views"
+    assert a == b
+
+
+class _FailsAfter(McapObserver):
+    def handle(self, key, kind, data, msg, publish_time_ns=None):
+        if kind.__name__ == "Command" and key.endswith("cmd/3"):
+            raise OSError(28, "No space left on device")
+        super().handle(key, kind, data, msg, publish_time_ns)
+
+
+def test_a_failing_child_is_an_error_in_the_run_and_what_it_wrote_stays(tmp_path):
+    out = tmp_path / "full.mcap"
+    with pytest.raises(OSError, match="No space left on device"):
+        simulate(_short(), observers=[InChildProcess(_FailsAfter(out, producer="plume-sim", chunk_size=1024))],
+                 collect=False)
+    assert read_recording(out).truth_raw(), "the chunks written before the error are readable"
+
+
+def test_the_child_finishes_the_file_when_the_run_dies(tmp_path):
+    out = tmp_path / "orphan.mcap"
+    pid = os.fork()
+    if pid == 0:  # the run: starts, hands over a few messages, dies without finishing
+        try:
+            w = InChildProcess(McapObserver(out, producer="plume-sim"))
+            sc = _short()
+            w.start(sc, [])
+            w._send(("batch", []))
+        finally:
+            os.kill(os.getpid(), signal.SIGKILL)
+    os.waitpid(pid, 0)
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline:  # the writer finishes the file on its own once it sees the pipe close
+        rec = read_recording(out) if out.exists() and out.stat().st_size else None
+        if rec is not None and not rec.truncated:
+            break
+        time.sleep(0.1)
+    assert rec is not None and not rec.truncated and rec.metadata().get("run"), "the file was finished"
