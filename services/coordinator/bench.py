@@ -224,14 +224,15 @@ VERSUS_RUNS = {  # name: the command line after the program (the issue's checks)
 }
 
 
-def _first_tick_ns(path: Path) -> int | None:
-    """Wall-clock time (log time, ns) of the first Tick in a recording, read with mcap's own reader (any version)."""
-    from mcap.reader import make_reader  # noqa: PLC0415
+def _first_step_s(recording: Path) -> float | None:
+    """Seconds from plume-up's start to the first step: the coordinator's line "all N participants joined;
+    running ..." in the .log beside the recording, stamped with the seconds since plume-up started."""
+    import re  # noqa: PLC0415
 
-    with path.open("rb") as f:
-        for schema, _, message in make_reader(f).iter_messages(log_time_order=True):
-            if schema is not None and schema.name.endswith("Tick"):
-                return message.log_time
+    log = recording.with_suffix(".log")
+    for line in log.read_text(errors="replace").splitlines() if log.exists() else ():
+        if "participants joined" in line and (hit := re.search(r"([0-9]+\.[0-9]+)s\]", line)):
+            return float(hit.group(1))
     return None
 
 
@@ -240,14 +241,15 @@ def _timed(argv: list[str], env: dict[str, str], cwd: Path) -> tuple[float, floa
     import subprocess  # noqa: PLC0415
 
     out = cwd / f"run-{time.monotonic_ns()}.mcap"
-    t0_ns, t0 = time.time_ns(), time.monotonic()
-    done = subprocess.run([*argv, "--out", str(out)], env=env, cwd=cwd, capture_output=True, text=True)
+    t0 = time.monotonic()
+    done = subprocess.run([*argv, "--out", str(out)], env=env, cwd=cwd, capture_output=True, text=True, check=False)
     wall = time.monotonic() - t0
     if done.returncode != 0:
         raise UsageError(f"{' '.join(argv)} exited {done.returncode}: {done.stderr.strip().splitlines()[-1:]}")
-    tick = _first_tick_ns(out)
-    out.unlink()
-    return wall, None if tick is None else (tick - t0_ns) / 1e9
+    first = _first_step_s(out)
+    for p in (out, out.with_suffix(".log"), out.with_suffix(".layout.json")):
+        p.unlink(missing_ok=True)
+    return wall, first
 
 
 def versus(a: argparse.Namespace) -> int:
@@ -275,9 +277,12 @@ def versus(a: argparse.Namespace) -> int:
                     cache = root / f"cold-{time.monotonic_ns()}" if name == "cold30" else warm[d]
                     wall, first = _timed([str(d / argv[0]), *argv[1:]],
                                          {**os.environ, "PLUME_CACHE_DIR": str(cache)}, root)
-                    times[d].append(first if name == "cold30" and first is not None else wall)
+                    if name == "cold30" and first is None:  # a recorder that does not stamp wall-clock times
+                        continue
+                    times[d].append(first if name == "cold30" else wall)
             b, o = _median(times[a.baseline]), _median(times[ours])
             print(f"{name:>6} {b:>11.1f} {o:>8.1f} {o / b:>14.2f}   {' '.join(argv)}", flush=True)
+    print("(nan: that installation's .log does not say when its first step began)")
     return 0
 
 

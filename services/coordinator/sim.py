@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import sys
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
 from collections.abc import Iterable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -206,3 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     return guarded(body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -318,3 +318,7 @@ def up(a) -> int:
     else:
         print_summary(s, text)
     return 0 if complete(s) else EXIT_LOST
+
+
+if __name__ == "__main__":
+    sys.exit(main())

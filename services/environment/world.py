@@ -6,8 +6,8 @@ One `World` is the single owner of the truth in a run. Each step k (time t_k = t
   3. `advance()`   -> moves the flow and the concentration (1) on by dt, and prepares the sensors' spline of the
      new field (the costly part of observing it).
 The field does not depend on the robots, so 2 and 3 commute: the field server advances the field while the
-robots compute, plume-sim does it on a thread meanwhile (the kernels drop the GIL); both give the same bits. The in-process reference (`plume-sim`) and
-the field server (`plume-env`) call exactly these.
+robots compute, plume-sim does it on a thread meanwhile (the kernels drop the GIL); both give the same bits.
+The in-process reference (`plume-sim`) and the field server (`plume-env`) call exactly these.
 """
 
 from __future__ import annotations

@@ -69,7 +69,9 @@ def test_the_team_spreads_evenly_again_after_a_heal(tmp_path):
     reformed = json.loads(stdout)["analysis"]["reformed_after_loss"]
     assert reformed["lost_at"] == pytest.approx(9.0)
     assert reformed["within_5_percent_from"] is not None
-    assert reformed["within_5_percent_from"] - 9.0 <= 1.5  # measured: 0.19 s
+    took = reformed["within_5_percent_from"] - 9.0
+    assert took <= 1.5, f"spec: even again within 1.5 s of the loss, took {took:.2f} s"
+    assert took <= 0.65, f"regression: measured 0.31 s (paper-multi, k5 = 5), took {took:.2f} s"
 
 
 def test_abort_names_the_robot_the_step_and_the_time(tmp_path):

@@ -40,6 +40,7 @@ def test_single_robot_tracks_the_front_within_2_percent(single):
     window = a.t >= 5.0
     rms = np.sqrt(np.mean((a.tracking[window] / c0) ** 2))
     assert rms <= 0.02, f"RMS front error over [5, 12] s is {100 * rms:.2f} % of c0"
+    assert rms <= 8e-4, f"regression: measured 0.039 % of c0, now {100 * rms:.3f} %"
 
 
 def test_single_robot_goes_all_the_way_around_the_front(single):
@@ -49,6 +50,7 @@ def test_single_robot_goes_all_the_way_around_the_front(single):
     assert front is not None and front.closed
     turns = abs(winding(a.x[:, 0, :], front.centroid)) / (2 * np.pi)
     assert turns >= 1.0, f"the robot went {turns:.2f} times around the front"
+    assert turns == pytest.approx(1.43, abs=0.05), f"regression: measured 1.43 turns, now {turns:.3f}"
 
 
 def test_thirty_robots_track_spread_and_cover_the_front(multi):
@@ -58,12 +60,16 @@ def test_thirty_robots_track_spread_and_cover_the_front(multi):
     window = a.t >= 4.0
     rms = np.sqrt(np.mean(a.tracking[window] ** 2)) / c.c0
     assert rms <= 0.02, f"group tracking error over [4, 12] s is {100 * rms:.2f} % of c0"
+    assert rms <= 2.5e-4, f"regression: measured 0.012 % of c0, now {100 * rms:.4f} %"
     rel_form = a.formation[-1] / a.spacing[-1]
     assert rel_form <= 0.10, f"formation error at 12 s is {100 * rel_form:.2f} % of the mean spacing"
+    assert rel_form == pytest.approx(0.0742, abs=0.005), f"regression: measured 7.42 %, now {100 * rel_form:.2f} %"
     f = a.front
     assert f["front_closed"], "the c0 front the robots are on is one closed curve at 12 s"
     assert f["boundary_gap"] <= 0.2 * c.l_dis
+    assert f["boundary_gap"] <= 1e-6, f"regression: the boundary robots meet (gap 0), now {f['boundary_gap']:.3g} m"
     assert f["coverage"] >= 0.8, f"the chain spans {100 * f['coverage']:.1f} % of the front"
+    assert f["coverage"] >= 0.99, f"regression: measured 99.6 %, now {100 * f['coverage']:.1f} %"
 
 
 def test_the_front_grows_and_the_sources_hold_their_concentration(multi):
