@@ -329,7 +329,8 @@ def compare_table(a: Analysis, b: Analysis, cmp: dict) -> str:
         labels = ("final", "mean", "max", "below 5 % from")
         rows += [(f"{n} {lab}", x, y) for lab, x, y in zip(labels, va, vb, strict=True)] if va[0] else [(n, "", "")]
     w = max(len(r[0]) for r in rows) + 2
-    lines = [f"{r[0]:<{w}}{r[1]:<24}{r[2]}" for r in rows]
+    wa = max(24, *(len(r[1]) + 2 for r in rows))
+    lines = [f"{r[0]:<{w}}{r[1]:<{wa}}{r[2]}" for r in rows]
     if cmp["same_ids_and_steps"]:
         lines.append(f"max |x_a - x_b| over all steps and robots: {_fmt(cmp['max_trajectory_difference'], ' m')}")
         lines.append("/truth messages byte-identical: " + ("yes" if cmp["truth_identical"] else "no"))

@@ -235,7 +235,7 @@ def _serve(observer: McapObserver, conn, parents_end) -> None:
             elif item[0] == "abandon":
                 ended = True
                 observer.abandon()
-    except Exception as e:  # noqa: BLE001  (a disk error, anything: the parent gets it as a line)
+    except Exception as e:
         with contextlib.suppress(OSError):
             conn.send(f"{type(e).__name__}: {e}")
         if not ended:  # close what can be closed (the chunks written so far are readable in any case)

@@ -37,6 +37,7 @@ POLICIES = ("heal", "abort")
 FIRST_STEP_S_PER_ROBOT = 0.05  # the first step's deadline: clock.deadline plus this per robot
 STATUS_WAIT_S = 3.0            # how long the environment has to say whose command it waits for
 PACE_REPORT_S = 1.0            # real time: at most one "cannot keep pace" diagnostic per this many seconds
+LATE_FRACTION = 0.5           # real time: a step that starts this much of its period after its slot is late
 
 
 @dataclass(frozen=True)
@@ -167,7 +168,8 @@ class Clock:
             return Outcome(False, k, str(e))
         if self._late_steps:
             self.rep.diag(k, self.t(k), "warning", "real time not kept",
-                          f"{self._late_steps} of {self.sc.clock.steps} steps ended after their wall-clock slot")
+                          f"{self._late_steps} of {self.sc.clock.steps + 1} steps started more than "
+                          f"{LATE_FRACTION:.0%} of a step after their wall-clock slot")
         return Outcome(True, self.sc.clock.steps, "all steps done")
 
     def pace(self, k: int, t0: float) -> None:
@@ -175,10 +177,13 @@ class Clock:
         factor = self.sc.clock.real_time
         if factor <= 0.0:
             return
-        slot = t0 + k * self.sc.clock.dt / factor
+        period = self.sc.clock.dt / factor
+        slot = t0 + k * period
         now = time.monotonic()
         if now <= slot:
             time.sleep(slot - now)
+            return
+        if k == 0 or now - slot <= LATE_FRACTION * period:  # step 0 defines the slots; jitter is not lateness
             return
         self._late_steps += 1
         if now - self._paced_at >= PACE_REPORT_S:

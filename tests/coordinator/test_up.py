@@ -5,12 +5,14 @@ Every test uses a free port, a timeout, and kills whatever it started, even when
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -63,6 +65,31 @@ def test_distributed_run_equals_the_reference(tmp_path, robots, scenario, durati
     a, b = _truth_bytes(out), [raw for _, raw in ref.collector.recording().truth_raw()]
     assert len(a) == round(duration / 0.01) + 1
     assert a == b, "the distributed /truth differs from plume-sim's"
+    _every_bus_message_validates_against_the_committed_schema(out)
+
+
+def _every_bus_message_validates_against_the_committed_schema(path):
+    """Each message on a key of ours (all but the views and `rejected`) against `schemas/wire/<its key's type>.json`,
+    the files a robot in another language is written from (read as files, not generated here)."""
+    import jsonschema
+
+    wire = Path(__file__).resolve().parents[2] / "schemas" / "wire"
+    rec = read_recording(path)
+    checked, validators = collections.Counter(), {}
+    for topic, _, _, data in rec.messages:
+        kind = rec.keys.kind_of(topic)
+        if kind is None or topic == rec.keys("rejected"):
+            continue
+        name = f"plume.{kind.__name__}"
+        if name not in validators:
+            schema = json.loads((wire / f"{name}.json").read_text())
+            validators[name] = jsonschema.validators.validator_for(schema)(schema)
+        errors = [e.message for e in validators[name].iter_errors(json.loads(data))]
+        assert not errors, f"{topic}: {errors[:3]}"
+        checked[name] += 1
+    need = {"plume.Truth", "plume.Sensors", "plume.Command", "plume.Tick", "plume.EnvDone", "plume.Start",
+            "plume.Stop", "plume.Stats", *(["plume.NeighbourMsg"] if rec.start().members[3:] else [])}
+    assert need <= set(checked), checked
 
 
 def _cmdline(pid):
