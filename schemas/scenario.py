@@ -223,9 +223,26 @@ class Scenario(_Conf):
 BUILTIN = ("puff", "cavity-re100", "paper-single", "paper-multi", "paper-lid")
 
 
+def _nonfinite(node: object, where: str = "") -> str | None:
+    """The dotted path of the first infinite or NaN number in a decoded scenario, or None."""
+    if isinstance(node, float) and not math.isfinite(node):
+        return where
+    items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, (list, tuple)) else ()
+    for k, v in items:
+        if (hit := _nonfinite(v, f"{where}.{k}" if where else str(k))) is not None:
+            return hit
+    return None
+
+
+def _finite(sc: Scenario, origin: str) -> Scenario:
+    if (where := _nonfinite(msgspec.to_builtins(sc))) is not None:
+        raise ScenarioError(f"{origin}: {where}: expected a finite number, not inf or nan")
+    return sc
+
+
 def _decode(data: bytes | str, origin: str) -> Scenario:
     try:
-        return msgspec.toml.decode(data, type=Scenario)
+        return _finite(msgspec.toml.decode(data, type=Scenario), origin)
     except msgspec.ValidationError as e:
         raise ScenarioError(f"{origin}: {_field_message(e)}") from None
     except msgspec.DecodeError as e:
@@ -292,7 +309,7 @@ def with_overrides(sc: Scenario, *, robots: int | None = None, controller: str |
     if t_end is not None:
         raw["clock"]["t_end"] = t_end
     try:
-        return msgspec.convert(raw, type=Scenario)
+        return _finite(msgspec.convert(raw, type=Scenario), sc.name)
     except msgspec.ValidationError as e:
         raise ScenarioError(f"{sc.name}: {_field_message(e)}") from None
 

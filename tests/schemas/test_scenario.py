@@ -68,6 +68,8 @@ BAD = [
     ('name = "x"\n[clock]\nt_deploy = 5.0\nt_end = 2.0\n', "clock.t_end"),
     ('name = "x"\n[plume\n', "not valid TOML"),
     ('[plume]\nk = 1.0\n', "name"),
+    ('name = "x"\n[robots.control]\nk4 = inf\n', "robots.control.k4"),  # a float with no bound: finite still
+    ('name = "x"\n[robots.control]\nk5 = inf\n', "robots.control.k5"),
 ]
 
 
@@ -91,6 +93,8 @@ def test_overrides_are_validated():
     assert (sc.robots.count, sc.robots.controller, sc.seed, sc.clock.t_end) == (5, "paper-printed", 3, 4.0)
     with pytest.raises(scn.ScenarioError, match=r"clock\.t_end"):
         scn.with_overrides(scn.load("paper-multi"), t_end=1.0)
+    with pytest.raises(scn.ScenarioError, match=r"robots\.control\.k5: expected a finite number"):
+        scn.with_overrides(scn.load("paper-multi"), settings=dict([scn.parse_setting("robots.control.k5=1e999")]))
 
 
 @pytest.mark.parametrize("cmd", ["plume-sim", "plume-field"])
