@@ -220,7 +220,7 @@ VERSUS_RUNS = {  # name: the command line after the program (the issue's checks)
     "sim": ["plume-sim", "--scenario", "paper-multi", "--quiet"],
     "up30": ["plume-up", "--robots", "30", "--no-progress"],
     "up100": ["plume-up", "--robots", "100", "--no-progress"],
-    "cold30": ["plume-up", "--robots", "30", "--no-progress"],  # with an empty flow cache: time to the first Tick
+    "cold30": ["plume-up", "--robots", "30", "--no-progress"],  # an empty flow cache: the time to the first step
 }
 
 
@@ -237,7 +237,7 @@ def _first_step_s(recording: Path) -> float | None:
 
 
 def _timed(argv: list[str], env: dict[str, str], cwd: Path) -> tuple[float, float | None]:
-    """(wall seconds, seconds from start to the first Tick) of one run; a failed run is a usage error."""
+    """(wall seconds, seconds from start to the first step, from its .log) of one run; a failed run is a usage error."""
     import subprocess  # noqa: PLC0415
 
     out = cwd / f"run-{time.monotonic_ns()}.mcap"
@@ -277,12 +277,13 @@ def versus(a: argparse.Namespace) -> int:
                     cache = root / f"cold-{time.monotonic_ns()}" if name == "cold30" else warm[d]
                     wall, first = _timed([str(d / argv[0]), *argv[1:]],
                                          {**os.environ, "PLUME_CACHE_DIR": str(cache)}, root)
-                    if name == "cold30" and first is None:  # a recorder that does not stamp wall-clock times
+                    if name == "cold30" and first is None:  # its .log does not say when the first step began
                         continue
                     times[d].append(first if name == "cold30" else wall)
             b, o = _median(times[a.baseline]), _median(times[ours])
             print(f"{name:>6} {b:>11.1f} {o:>8.1f} {o / b:>14.2f}   {' '.join(argv)}", flush=True)
-    print("(nan: that installation's .log does not say when its first step began)")
+            if not (times[a.baseline] and times[ours]):
+                print("       (nan: that installation's .log does not say when its first step began)")
     return 0
 
 

@@ -82,12 +82,7 @@ def time_step(grid: Grid, re: float, speed: float, cfl: float = CFL, viscous: fl
     return min(cfl * min(grid.hx, grid.hy) / speed, viscous / (re * speed**2))
 
 
-def _k1(n: int, h: float, end: float) -> sp.csr_matrix:
-    """1-D -d^2/dx^2, (n, n), end rows `end`: 1 Neumann, 2 Dirichlet on the node, 3 Dirichlet midway."""
-    d = np.full(n, 2.0)
-    d[0] = d[-1] = end
-    off = -np.ones(n - 1)
-    return sp.diags([off, d, off], [-1, 0, 1], format="csr") / h**2
+_k1 = steady.laplacian_1d
 
 
 def _factor(a: sp.spmatrix):  # -> scipy's SuperLU, which has no public type

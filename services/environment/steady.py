@@ -123,8 +123,9 @@ def _stacked(m: sp.spmatrix, above: int, below: int) -> sp.csr_matrix:
     return sp.vstack([sp.csr_matrix((above, m.shape[1])), m, sp.csr_matrix((below, m.shape[1]))], format="csr")
 
 
-def _k1(n: int, h: float, end: float) -> sp.csr_matrix:
-    """1-D -d^2/dx^2, (n, n), end rows `end`: 2 Dirichlet on the node, 3 Dirichlet midway (as in flow)."""
+def laplacian_1d(n: int, h: float, end: float) -> sp.csr_matrix:
+    """1-D -d^2/dx^2, (n, n), end rows `end`: 1 Neumann, 2 Dirichlet on the node, 3 Dirichlet midway (the
+    projection method's matrices in `flow` are built from it too)."""
     d = np.full(n, 2.0)
     d[0] = d[-1] = end
     off = -np.ones(n - 1)
@@ -169,8 +170,8 @@ class SteadySystem:
         self.grid, self.nu, self.gamma, self.walls = grid, 1.0 / re, float(gamma), walls
         nx, ny, hx, hy = grid.nx, grid.ny, grid.hx, grid.hy
         self.n_u, self.n_v = ny * (nx - 1), (ny - 1) * nx
-        a_u = _kron(_eye(ny), _k1(nx - 1, hx, 2)) + _kron(_k1(ny, hy, 3), _eye(nx - 1))
-        a_v = _kron(_eye(ny - 1), _k1(nx, hx, 3)) + _kron(_k1(ny - 1, hy, 2), _eye(nx))
+        a_u = _kron(_eye(ny), laplacian_1d(nx - 1, hx, 2)) + _kron(laplacian_1d(ny, hy, 3), _eye(nx - 1))
+        a_v = _kron(_eye(ny - 1), laplacian_1d(nx, hx, 3)) + _kron(laplacian_1d(ny - 1, hy, 2), _eye(nx))
         self.a = sp.block_diag([a_u, a_v], format="csr")
         b_u, b_v = np.zeros((ny, nx - 1)), np.zeros((ny - 1, nx))  # the ghosts' 2 u_wall / h^2
         b_u[0], b_u[-1] = 2.0 * walls.u_south / hy**2, 2.0 * walls.u_north / hy**2
