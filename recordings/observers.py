@@ -16,6 +16,7 @@ import contextlib
 import multiprocessing
 import os
 import pickle
+import signal
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -146,28 +147,37 @@ class Collector:
 class InChildProcess:
     """An observer (the MCAP writer) run in a child process forked from this one, so that writing, compressing
     and the views take the second core while the run goes on: it gets the messages' bytes in batches over a pipe
-    and decodes them itself (the run's own decoded messages are not sent). The file it writes is the one the
-    observer would write in this process, byte for byte (a test). If the child fails (a disk error), the next
-    `handle` or `finish` raises OSError with its error; if this process dies, the child sees the pipe close and
-    finishes the file with what it has."""
+    and decodes them itself (the run's own decoded messages are not sent). The file holds what the observer
+    would write in this process: the same messages, metadata and attachments (a test). If the child fails (a disk
+    error), the next batch sent or `finish` raises OSError with its error, once; if this process dies, the child
+    sees the pipe close and finishes the file with what it has. A Ctrl-C never cuts a batch in half: SIGINT waits
+    while one is sent, so `finish` after it still closes the file with everything handed over."""
 
     BATCH = 512  # messages per send (a 30-robot step is about 120)
 
     def __init__(self, observer: McapObserver) -> None:
         self.path = observer.path
-        ctx = multiprocessing.get_context("fork")  # before any thread of the run exists; nothing to import again
+        ctx = multiprocessing.get_context("fork")  # nothing to import again; the child uses no thread of ours
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_serve, args=(observer, child, self._conn), name="plume-writer",
                                  daemon=True)
         self._proc.start()
         child.close()
         self._batch: list[tuple[str, type, bytes]] = []
+        self._failed: str | None = None
 
     def _send(self, item: tuple) -> None:
+        if self._failed is not None:
+            raise OSError(self._failed)
+        data = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # a frame is sent whole or not at all
         try:
-            self._conn.send_bytes(pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL))
+            self._conn.send_bytes(data)
         except (BrokenPipeError, ConnectionResetError):
-            raise OSError(f"the writer of {self.path} failed: {self._reply()}") from None
+            self._failed = f"the writer of {self.path} failed: {self._reply()}"
+            raise OSError(self._failed) from None
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
     def _reply(self) -> str:
         self._proc.join(30.0)
@@ -186,15 +196,30 @@ class InChildProcess:
             self._batch = []
 
     def _end(self, item: tuple) -> None:
-        if self._batch:
-            self._send(("batch", self._batch))
-            self._batch = []
-        self._send(item)
-        self._conn.send_bytes(b"")  # the end: the child replies "" when the file is closed
-        error = self._reply()
+        if self._conn.closed:  # finished already, or its failure already raised
+            return
+        try:
+            if self._batch:
+                self._send(("batch", self._batch))
+                self._batch = []
+            self._send(item)
+            self._send_end()
+            error = self._reply()
+        except OSError:
+            self._conn.close()
+            raise
         self._conn.close()
         if error:
             raise OSError(f"the writer of {self.path} failed: {error}")
+
+    def _send_end(self) -> None:
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            self._conn.send_bytes(b"")  # the end: the child replies "" when the file is closed
+        except (BrokenPipeError, ConnectionResetError):
+            raise OSError(f"the writer of {self.path} failed: {self._reply()}") from None
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
     def finish(self, reason: str = "", ok: bool = True) -> None:
         self._end(("finish", reason, ok))
@@ -206,8 +231,6 @@ class InChildProcess:
 
 def _serve(observer: McapObserver, conn, parents_end) -> None:
     """The child: feed `observer` what comes on `conn` until the end (or the parent is gone: then finish)."""
-    import signal  # noqa: PLC0415
-
     parents_end.close()  # else the pipe never closes when the parent dies
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the run's to handle: it then finishes the file

@@ -2,9 +2,10 @@
 
 All keys sit under a prefix (default "plume") so that several runs can share a router. What a process reads
 for its steps lies under its own inbox, `<who>/in/**` (robot i: `robot/i/in/**`, the environment: `env/in/**`,
-the coordinator: `clock/in/**`), so each process needs one subscriber for its step traffic. A process
+the coordinator: `clock/in/**`), so one key expression covers each process's step traffic (a robot reads it
+with two subscribers: `in/*` wakes it, `in/from/*` does not). A process
 publishes step traffic only into other processes' inboxes: robot j puts `env/in/cmd/j` (its command) and
-`robot/i/in/from/j` for its current neighbours i, nothing else (README, "Key expressions").
+`robot/i/in/from/j` for its current neighbours i, nothing else (README, "The wire protocol").
 """
 
 from __future__ import annotations

@@ -116,7 +116,8 @@ class Deploy(_Conf):
 class Control(_Conf):
     """The front c = c0 every controller tracks, and the paper method's gains (Sections III-IV), named as in the
     paper; the switches below revert each of our departures from the printed method alone (README, "The
-    paper as printed and as it works"). `--controller paper-printed` sets them all to the printed forms."""
+    paper's equations, and where the default differs"). `--controller paper-printed` sets them all to the
+    printed forms."""
 
     c0: Positive = 0.1
     k4: float = 3.0            # patrol speed of robot 1 (robot n gets -k4); single robot: v_d

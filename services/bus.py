@@ -5,11 +5,12 @@ and only the flags that were given change it (`--mode`, `--connect`, `--listen`,
 file, a process is a client of `tcp/127.0.0.1:7447` with multicast scouting and shared memory off (a run never
 depends on anything outside the endpoints it is given).
 
-Receiving. A process reads all its step traffic from ONE subscriber on its inbox (`<who>/in/**`) with a zenoh
-FIFO channel, on its own thread, blocking in `recv()` with the GIL released: no Python callback per sample (a
-callback handing samples to a queue cost 1.5 times the CPU and latency here). Rare events (a Stop, a Topology,
-a liveliness change, a signal, a timer) arrive through callbacks that `post` them and wake the inbox with a
-session-local put on its wake key, which never leaves the process.
+Receiving. A process reads all its step traffic from its inbox (`<who>/in/**`; a robot splits it into a waking
+and a quiet subscriber, see `Node.listen`) with zenoh FIFO channels, on its own thread, blocking in `recv()`
+with the GIL released: no Python callback per sample (a callback handing samples to a queue cost 1.5 times the
+CPU and latency here). Rare events (a Stop, a Topology, a liveliness change, a signal, a timer) arrive through
+callbacks that `post` them and wake the inbox with a session-local put on its wake key, which never leaves the
+process.
 """
 
 from __future__ import annotations
@@ -219,7 +220,8 @@ class Node:
 
         `quiet`: keys (outside `inbox`) whose samples wake nobody: `recv` hands them out whenever it runs, before
         the sample that woke it. A robot's neighbours' messages come so: they precede the sensors of the step
-        that needs them (README, "Lock-step"), and the robot wakes once per step instead of three times."""
+        that needs them (README, "The wire protocol", a step), and the robot wakes once per step, not three
+        times."""
         self._inbox = self.session.declare_subscriber(inbox, zenoh.handlers.FifoChannel(capacity))
         if quiet is not None:
             self._quiet = self.session.declare_subscriber(quiet, zenoh.handlers.FifoChannel(capacity))

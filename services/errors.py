@@ -23,5 +23,9 @@ class BusError(UsageError):
     """A zenoh session that cannot be opened (bad endpoint, port in use, refused credentials)."""
 
 
+class StartError(UsageError):
+    """A process of the run could not be started (the robot launcher died, the machine is out of processes)."""
+
+
 class ProtocolError(UsageError):
     """A participant speaking another wire protocol version than the run's."""

@@ -224,31 +224,35 @@ VERSUS_RUNS = {  # name: the command line after the program (the issue's checks)
 }
 
 
-def _first_step_s(recording: Path) -> float | None:
-    """Seconds from plume-up's start to the first step: the coordinator's line "all N participants joined;
-    running ..." in the .log beside the recording, stamped with the seconds since plume-up started."""
-    import re  # noqa: PLC0415
-
-    log = recording.with_suffix(".log")
-    for line in log.read_text(errors="replace").splitlines() if log.exists() else ():
-        if "participants joined" in line and (hit := re.search(r"([0-9]+\.[0-9]+)s\]", line)):
-            return float(hit.group(1))
-    return None
-
-
 def _timed(argv: list[str], env: dict[str, str], cwd: Path) -> tuple[float, float | None]:
-    """(wall seconds, seconds from start to the first step, from its .log) of one run; a failed run is a usage error."""
+    """(wall seconds, seconds from start to the first step) of one run; a failed run is a usage error. The first
+    step is when the coordinator's line "all N participants joined; running ..." reaches the .log beside the
+    recording (plume-up writes every process's lines there as they come), watched while the run goes on."""
     import subprocess  # noqa: PLC0415
 
     out = cwd / f"run-{time.monotonic_ns()}.mcap"
+    log = out.with_suffix(".log")
     t0 = time.monotonic()
-    done = subprocess.run([*argv, "--out", str(out)], env=env, cwd=cwd, capture_output=True, text=True, check=False)
+    err_path = out.with_suffix(".err")
+    with err_path.open("w") as err_file:  # a file, not a pipe: nobody reads a pipe while the run goes on
+        p = subprocess.Popen([*argv, "--out", str(out)], env=env, cwd=cwd, stdout=subprocess.DEVNULL,
+                             stderr=err_file)
+    first, seen = None, 0
+    while p.poll() is None:
+        if first is None and log.exists():
+            with log.open("rb") as f:
+                f.seek(seen)
+                chunk = f.read()
+            if b"participants joined" in chunk:
+                first = time.monotonic() - t0
+            seen += chunk.rfind(b"\n") + 1
+        time.sleep(0.02)
     wall = time.monotonic() - t0
-    if done.returncode != 0:
-        raise UsageError(f"{' '.join(argv)} exited {done.returncode}: {done.stderr.strip().splitlines()[-1:]}")
-    first = _first_step_s(out)
-    for p in (out, out.with_suffix(".log"), out.with_suffix(".layout.json")):
-        p.unlink(missing_ok=True)
+    err = err_path.read_text(errors="replace")
+    if p.returncode != 0:
+        raise UsageError(f"{' '.join(argv)} exited {p.returncode}: {(err.strip().splitlines() or [''])[-1]}")
+    for f in (out, log, err_path, out.with_suffix(".layout.json")):
+        f.unlink(missing_ok=True)
     return wall, first
 
 
@@ -277,13 +281,13 @@ def versus(a: argparse.Namespace) -> int:
                     cache = root / f"cold-{time.monotonic_ns()}" if name == "cold30" else warm[d]
                     wall, first = _timed([str(d / argv[0]), *argv[1:]],
                                          {**os.environ, "PLUME_CACHE_DIR": str(cache)}, root)
-                    if name == "cold30" and first is None:  # its .log does not say when the first step began
+                    if name == "cold30" and first is None:  # its .log never said that the first step began
                         continue
                     times[d].append(first if name == "cold30" else wall)
             b, o = _median(times[a.baseline]), _median(times[ours])
             print(f"{name:>6} {b:>11.1f} {o:>8.1f} {o / b:>14.2f}   {' '.join(argv)}", flush=True)
             if not (times[a.baseline] and times[ours]):
-                print("       (nan: that installation's .log does not say when its first step began)")
+                print("       (nan: that installation's .log never said when its first step began)")
     return 0
 
 

@@ -175,24 +175,31 @@ class Launcher:
 
     def _read(self) -> None:
         assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            msg = json.loads(line)
+        try:
+            for line in self.proc.stdout:
+                msg = json.loads(line)
+                with self._cond:
+                    if "exit" in msg:
+                        self._exits[msg["pid"]] = msg["exit"]
+                    else:
+                        self._pids.append(msg["pid"])
+                    self._cond.notify_all()
+        except (ValueError, KeyError, OSError):  # not the launcher's protocol: treat it as gone (its log says why)
+            pass
+        finally:
             with self._cond:
-                if "exit" in msg:
-                    self._exits[msg["pid"]] = msg["exit"]
-                else:
-                    self._pids.append(msg["pid"])
+                self._gone = True
                 self._cond.notify_all()
-        with self._cond:
-            self._gone = True
-            self._cond.notify_all()
 
     def spawn(self, name: str, args: list[str], timeout: float = 30.0) -> Forked:
         with self._cond:
             have = len(self._pids)
         assert self.proc.stdin is not None
-        self.proc.stdin.write((json.dumps({"name": name, "args": args, "log": self.log_path}) + "\n").encode())
-        self.proc.stdin.flush()
+        try:
+            self.proc.stdin.write((json.dumps({"name": name, "args": args, "log": self.log_path}) + "\n").encode())
+            self.proc.stdin.flush()
+        except OSError:  # the launcher is gone
+            raise RuntimeError(f"the robot launcher is gone (exit {self.proc.poll()}); see the log") from None
         end = time.monotonic() + timeout
         with self._cond:
             while len(self._pids) == have:

@@ -173,7 +173,8 @@ class Clock:
         return Outcome(True, self.sc.clock.steps, "all steps done")
 
     def pace(self, k: int, t0: float) -> None:
-        """Real time: Tick(k) not before k dt / F seconds after Tick(0); a step already late is a diagnostic."""
+        """Real time: Tick(k) not before k dt / F seconds after Tick(0); a step that starts more than
+        LATE_FRACTION of a period after its slot is counted late, and said in a diagnostic (at most one a second)."""
         factor = self.sc.clock.real_time
         if factor <= 0.0:
             return

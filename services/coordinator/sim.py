@@ -15,6 +15,7 @@ as numpy arrays without any file. From a notebook::
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from collections.abc import Iterable, Sequence
@@ -196,8 +197,12 @@ def main(argv: list[str] | None = None) -> int:
         except ControllerError as e:
             writer.abandon()
             raise UsageError(str(e)) from None
+        except OSError as e:  # the recording failed (a full disk): what was written is readable
+            print(f"plume-sim: {e}", file=sys.stderr)
+            return EXIT_FAILED
         except BaseException as e:  # a bug or Ctrl-C: what has been recorded is kept, the file finished
-            writer.finish(f"plume-sim stopped: {type(e).__name__}", False)
+            with contextlib.suppress(OSError):
+                writer.finish(f"plume-sim stopped: {type(e).__name__}", False)
             raise
         if not r.ok:
             print(f"plume-sim: {r.reason}; recording finished in {out}", file=sys.stderr)

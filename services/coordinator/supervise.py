@@ -24,6 +24,7 @@ import msgspec
 from schemas.keys import Keys
 from schemas.scenario import Scenario
 from services.coordinator.launcher import Forked, Launcher
+from services.errors import StartError
 
 CHILD_EXIT_WAIT_S = 20.0
 # Every participant computes on one thread: with a process per robot the cores are already shared, and BLAS threads
@@ -96,7 +97,8 @@ def start_children(sc: Scenario, endpoint: str, prefix: str, out: Path, log, ext
     coordinator = kids[first + 1]
 
     def joining() -> int:
-        return sum(k.proc.poll() is None and not joined.has(k.name) for k in kids[first:])  # type: ignore[union-attr]
+        return sum(k.name != "launcher" and k.proc.poll() is None and not joined.has(k.name)  # type: ignore[union-attr]
+                   for k in kids[first:])
 
     if not agents:
         return kids
@@ -106,7 +108,10 @@ def start_children(sc: Scenario, endpoint: str, prefix: str, out: Path, log, ext
         for i in range(1, sc.robots.count + 1):
             while joined is not None and coordinator.proc.poll() is None and joining() >= JOIN_WINDOW:
                 time.sleep(0.02)
-            kids.append(Child(f"robot-{i}", launcher.spawn(f"robot-{i}", ["--id", str(i), *bus(f"robot-{i}")])))
+            try:
+                kids.append(Child(f"robot-{i}", launcher.spawn(f"robot-{i}", ["--id", str(i), *bus(f"robot-{i}")])))
+            except RuntimeError as e:
+                raise StartError(f"cannot start robot-{i}: {e}") from None
     finally:
         launcher.done()
     return kids

@@ -7,7 +7,7 @@ gives the tracking RMS from 2 s after deployment (% of c0), the formation error 
 the boundary robots' gap and the chain's coverage of the front (`recordings.analyze.headline`).
 
 `--preset departures` reverts each of our departures from the printed method alone, on paper-single and on
-paper-multi (README, "The paper as printed and as it works").
+paper-multi (README, "The paper's equations, and where the default differs").
 """
 
 from __future__ import annotations

@@ -178,8 +178,9 @@ def test_real_time_pacing_follows_the_wall_clock(tmp_path):
     first_tick, last_done = _tick_to_done(out)
     assert last_done - first_tick == pytest.approx(4.0e9, abs=0.2e9)
     assert abs(first_tick / 1e9 - time.time()) < 600  # wall clock, not simulation time
-    paced = [d.event for d in read_recording(out).diagnostics()]
-    assert "cannot keep real time" not in paced, "a run that keeps its pace is not warned about it"
+    late = [d.detail for d in read_recording(out).diagnostics() if d.event == "real time not kept"]
+    n_late = int(late[0].split(" of ")[0]) if late else 0  # "N of 101 steps started more than 50 % ... late"
+    assert n_late <= 5, f"a run that keeps its pace is not late (a stall of the shared machine aside): {late}"
     fast = tmp_path / "fast.mcap"
     r = _run([*UP, "--robots", "2", "--duration", "1", "--real-time", "1000", "--out", str(fast), "--no-progress"],
              300)

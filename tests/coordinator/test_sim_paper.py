@@ -1,5 +1,5 @@
 """The in-process reference on the paper's scenarios: the paper gives no numbers, so the spec bounds are ours
-(README, "The paper as printed and as it works"); each test also asserts at most twice what is measured.
+(README, "The paper's equations, and where the default differs"); each test also asserts at most twice what is measured.
 
 Each run is the real `plume-sim` pipeline (World + Robot + the controller) with the in-memory collector, and the
 figures come through the same analysis `plume-analyze` prints from a recording.

@@ -70,3 +70,25 @@ def test_the_child_finishes_the_file_when_the_run_dies(tmp_path):
             break
         time.sleep(0.1)
     assert rec is not None and not rec.truncated and rec.metadata().get("run"), "the file was finished"
+
+
+def test_ctrl_c_in_plume_sim_finishes_the_recording(tmp_path):
+    """SIGINT while the run hands batches to the writer: exit 130, and the file is complete (its footer written)
+    with every step up to the interruption."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "cut.mcap"
+    p = subprocess.Popen([sys.executable, "-m", "services.coordinator.sim", "--scenario", "paper-multi", "--quiet",
+                          "--out", str(out)], stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60.0
+    while not (out.exists() and out.stat().st_size > 2_000_000) and time.monotonic() < deadline:
+        time.sleep(0.05)  # well into the run: a few hundred steps written
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    assert "Traceback" not in err, err
+    rec = read_recording(out)
+    assert not rec.truncated, "the file was finished"
+    steps = [t.step for t, _ in rec.truth_raw()]
+    assert 0 < steps[-1] < 1000 and steps == list(range(steps[-1] + 1))
