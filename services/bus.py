@@ -168,6 +168,7 @@ class Node:
     """One process's session. Use as a context manager so the session is always closed."""
 
     def __init__(self, params: BusParams) -> None:
+        init_logging()  # RUST_LOG works in every process, not only the router's
         try:
             self.session = zenoh.open(make_config(params))
         except zenoh.ZError as e:
