@@ -288,9 +288,13 @@ def end_lines(a: Analysis) -> list[str]:
                    f" ({a.spacing[-1]:.3g} m)")
     if (heal := reformed_after_loss(a)) is not None:
         t_lost, t_ok = heal
-        out.append(f"            after the robot lost at t = {t_lost:.2f} s the formation is within 5 % of even"
-                   " spacing " + (f"again from t = {t_ok:.2f} s ({t_ok - t_lost:.2f} s later)" if t_ok is not None
-                      else "not again by the end"))
+        if a.formation is None or not math.isfinite(a.formation[-1]):  # fewer than three robots left
+            out.append(f"            after the robot lost at t = {t_lost:.2f} s fewer than three robots remain: the"
+                       " formation error is undefined")
+        else:
+            out.append(f"            after the robot lost at t = {t_lost:.2f} s the formation is within 5 % of even"
+                       " spacing " + (f"again from t = {t_ok:.2f} s ({t_ok - t_lost:.2f} s later)"
+                                      if t_ok is not None else "not again by the end"))
     if a.front is not None:
         f = a.front
         shape = "closed" if f["front_closed"] else "open"
