@@ -210,6 +210,7 @@ def to_dict(a: Analysis) -> dict:
                       "steps_lost": a.steps_lost},
         "front_reached_at": a.t_front,
         "final_front": a.front,
+        "headline": headline(a),
         "reformed_after_loss": None if (h := reformed_after_loss(a)) is None
         else {"lost_at": h[0], "within_5_percent_from": h[1]},
         "window": "from the first time the tracking error fell below 5 % of c0"
@@ -286,6 +287,9 @@ def end_lines(a: Analysis) -> list[str]:
     if a.formation is not None and a.spacing is not None and math.isfinite(a.formation[-1]) and a.spacing[-1] > 0:
         out[0] += (f", formation error {100 * a.formation[-1] / a.spacing[-1]:.3g} % of the mean spacing"
                    f" ({a.spacing[-1]:.3g} m)")
+    if (rms := headline(a)["tracking_rms_pct"]) is not None:
+        out.insert(0, f"tracking    RMS over [{float(a.t[0]) + HEADLINE_FROM_S:.3g}, {float(a.t[-1]):.3g}] s:"
+                      f" {rms:.3g} % of c0 (the paper's group tracking error)")
     if (heal := reformed_after_loss(a)) is not None:
         t_lost, t_ok = heal
         if a.formation is None or not math.isfinite(a.formation[-1]):  # fewer than three robots left

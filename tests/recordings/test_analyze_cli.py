@@ -107,6 +107,17 @@ def test_window_after_the_front_is_reached(tmp_path, capsys):
     assert tr["final"] == pytest.approx(0.001, abs=TOL)
 
 
+def test_headline_tracking_rms_is_over_the_steps_from_2_s_on(tmp_path, capsys):
+    """The figure the README quotes for every run: RMS of the group tracking error over t >= t_start + 2 s."""
+    p = tmp_path / "rms.mcap"
+    record(p, [(circle(3), np.full(3, C0 + 0.001 * k)) for k in range(30)])  # t = 0 .. 2.9 s
+    want = 100 * 0.001 * math.sqrt(sum(k * k for k in range(20, 30)) / 10) / C0  # steps 20..29, by hand
+    d = analyse_json(capsys, p)
+    assert d["headline"]["tracking_rms_pct"] == pytest.approx(want, rel=1e-12)
+    assert main([str(p)]) == 0
+    assert f"RMS over [2, 2.9] s: {want:.3g} % of c0" in capsys.readouterr().out
+
+
 def test_single_robot_has_no_formation_error(tmp_path, capsys):
     p = tmp_path / "one.mcap"
     record(p, steady(np.array([[1.0, 2.0]]), [C0 + 0.01]))
