@@ -167,9 +167,12 @@ class InChildProcess:
         self._failed: str | None = None
 
     def _send(self, item: tuple) -> None:
+        self._write(pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL))
+
+    def _write(self, data: bytes) -> None:
+        """One frame to the child (b"": the end); the child's own error, once, if it has gone."""
         if self._failed is not None:
             raise OSError(self._failed)
-        data = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # a frame is sent whole or not at all
         try:
             self._conn.send_bytes(data)
@@ -203,23 +206,12 @@ class InChildProcess:
                 self._send(("batch", self._batch))
                 self._batch = []
             self._send(item)
-            self._send_end()
+            self._write(b"")  # the end: the child replies "" when the file is closed
             error = self._reply()
-        except OSError:
+        finally:
             self._conn.close()
-            raise
-        self._conn.close()
         if error:
             raise OSError(f"the writer of {self.path} failed: {error}")
-
-    def _send_end(self) -> None:
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-        try:
-            self._conn.send_bytes(b"")  # the end: the child replies "" when the file is closed
-        except (BrokenPipeError, ConnectionResetError):
-            raise OSError(f"the writer of {self.path} failed: {self._reply()}") from None
-        finally:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
     def finish(self, reason: str = "", ok: bool = True) -> None:
         self._end(("finish", reason, ok))
