@@ -63,6 +63,17 @@ def positive_int(s: str) -> int:
     return v
 
 
+def robot_counts(s: str) -> list[int]:
+    """'10,30,100' -> [10, 30, 100] (`--robots` of plume-bench and plume-sweep)."""
+    try:
+        out = [int(x) for x in s.split(",") if x]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r} is not a comma-separated list of robot counts") from None
+    if not out or min(out) < 1:
+        raise argparse.ArgumentTypeError(f"{s!r}: robot counts must be at least 1")
+    return out
+
+
 def positive_float(s: str) -> float:
     try:
         v = float(s)

@@ -18,18 +18,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.cli import Parser, guarded, positive_int
+from services.cli import Parser, guarded, positive_int, robot_counts
 from services.errors import UsageError
-
-
-def _robot_list(s: str) -> list[int]:
-    try:
-        out = [int(x) for x in s.split(",") if x]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{s!r} is not a comma-separated list of robot counts") from None
-    if not out or min(out) < 1:
-        raise argparse.ArgumentTypeError("robot counts must be at least 1")
-    return out
 
 
 def pss_mib(pid: int) -> float | None:
@@ -296,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = p.add_subparsers(dest="what", required=True)
     sub.add_parser("field", help="one field step: ours vs py-pde", add_help=False)
     b = sub.add_parser("bus", help="co-simulation step rate vs a bare barrier")
-    b.add_argument("--robots", type=_robot_list, default=[10, 30, 100], help="comma-separated N (default 10,30,100)")
+    b.add_argument("--robots", type=robot_counts, default=[10, 30, 100], help="comma-separated N (default 10,30,100)")
     b.add_argument("--steps", type=positive_int, default=200, help="steps per run (default 200)")
     b.add_argument("--scenario", default="paper-multi")
     b.add_argument("--acl", action="store_true",
@@ -304,11 +294,11 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--pairs", type=positive_int, default=3, help="with --acl: plain/ACL run pairs per N (default 3)")
     b.add_argument("--no-helics", action="store_true", help="leave HELICS's barrier out")
     mem = sub.add_parser("memory", help="PSS per process by role, half-way through a run")
-    mem.add_argument("--robots", type=_robot_list, default=[30, 100], help="comma-separated N (default 30,100)")
+    mem.add_argument("--robots", type=robot_counts, default=[30, 100], help="comma-separated N (default 30,100)")
     mem.add_argument("--steps", type=positive_int, default=200, help="steps per run (default 200)")
     mem.add_argument("--scenario", default="paper-multi")
     e = sub.add_parser("errors", help="the paper's indices at the end of the run against N (plume-sim)")
-    e.add_argument("--robots", type=_robot_list, default=[5, 10, 20, 30, 50, 100],
+    e.add_argument("--robots", type=robot_counts, default=[5, 10, 20, 30, 50, 100],
                    help="comma-separated N (default 5,10,20,30,50,100)")
     e.add_argument("--scenario", default="paper-multi")
     e.add_argument("--plot", type=Path, default=None, metavar="FILE.png", help="also draw both errors against N")

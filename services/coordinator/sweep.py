@@ -23,7 +23,7 @@ from multiprocessing import get_context
 from pathlib import Path
 
 from schemas import scenario as scn
-from services.cli import Parser, guarded, positive_int
+from services.cli import Parser, guarded, positive_int, robot_counts
 from services.errors import UsageError
 
 COLUMNS = ("tracking_rms_pct", "formation_pct", "boundary_gap_m", "coverage_pct")
@@ -191,13 +191,6 @@ def _ints(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers") from None
 
 
-def _counts(text: str) -> list[int]:
-    out = _ints(text)
-    if not out or min(out) < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: robot counts must be at least 1")
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     p = Parser(prog="plume-sweep", description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", "-s", default="paper-multi", metavar="NAME|FILE")
@@ -207,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="a scenario field and its values; repeat for a grid of every combination")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="settings",
                    help="one value for every run (repeatable)")
-    p.add_argument("--robots", type=_counts, default=None, metavar="N1,N2,...", help="robot counts")
+    p.add_argument("--robots", type=robot_counts, default=None, metavar="N1,N2,...", help="robot counts")
     p.add_argument("--seeds", type=_ints, default=None, metavar="S1,S2,...", help="seeds (noise, Remark 5)")
     p.add_argument("--controller", default=None, metavar="NAME", help="what every robot runs")
     p.add_argument("--jobs", "-j", type=positive_int, default=os.cpu_count() or 1, help="parallel runs")
