@@ -17,6 +17,7 @@ import multiprocessing
 import os
 import pickle
 import signal
+import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -150,8 +151,8 @@ class InChildProcess:
     and decodes them itself (the run's own decoded messages are not sent). The file holds what the observer
     would write in this process: the same messages, metadata and attachments (a test). If the child fails (a disk
     error), the next batch sent or `finish` raises OSError with its error, once; if this process dies, the child
-    sees the pipe close and finishes the file with what it has. A Ctrl-C never cuts a batch in half: SIGINT waits
-    while one is sent, so `finish` after it still closes the file with everything handed over."""
+    sees the pipe close and finishes the file with what it has. A Ctrl-C never cuts a batch in half nor has it sent
+    twice: it waits while one is sent, so `finish` after it closes the file with everything handed over, once."""
 
     BATCH = 512  # messages per send (a 30-robot step is about 120)
 
@@ -166,21 +167,26 @@ class InChildProcess:
         self._batch: list[tuple[str, type, bytes]] = []
         self._failed: str | None = None
 
-    def _send(self, item: tuple) -> None:
-        self._write(pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL))
+    def _send(self, item: tuple, then: Callable[[], object] | None = None) -> None:
+        self._write(pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL), then)
 
-    def _write(self, data: bytes) -> None:
-        """One frame to the child (b"": the end); the child's own error, once, if it has gone."""
+    def _send_batch(self) -> None:
+        self._send(("batch", self._batch), then=self._batch.clear)  # cleared before a Ctrl-C can strike
+
+    def _write(self, data: bytes, then: Callable[[], object] | None = None) -> None:
+        """One frame to the child (b"": the end), then `then()`, both before a Ctrl-C is let through (else the
+        frame could be cut, or sent and its batch kept and sent again by `finish`); the child's own error, once,
+        if it has gone."""
         if self._failed is not None:
             raise OSError(self._failed)
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # a frame is sent whole or not at all
-        try:
-            self._conn.send_bytes(data)
-        except (BrokenPipeError, ConnectionResetError):
-            self._failed = f"the writer of {self.path} failed: {self._reply()}"
-            raise OSError(self._failed) from None
-        finally:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        with _sigint_deferred():
+            try:
+                self._conn.send_bytes(data)
+            except (BrokenPipeError, ConnectionResetError):
+                self._failed = f"the writer of {self.path} failed: {self._reply()}"
+                raise OSError(self._failed) from None
+            if then is not None:
+                then()
 
     def _reply(self) -> str:
         self._proc.join(30.0)
@@ -195,16 +201,14 @@ class InChildProcess:
     def handle(self, key: str, kind: type, data: bytes, msg: msgspec.Struct) -> None:
         self._batch.append((key, kind, data))
         if len(self._batch) >= self.BATCH:
-            self._send(("batch", self._batch))
-            self._batch = []
+            self._send_batch()
 
     def _end(self, item: tuple) -> None:
         if self._conn.closed:  # finished already, or its failure already raised
             return
         try:
             if self._batch:
-                self._send(("batch", self._batch))
-                self._batch = []
+                self._send_batch()
             self._send(item)
             self._write(b"")  # the end: the child replies "" when the file is closed
             error = self._reply()
@@ -219,6 +223,27 @@ class InChildProcess:
     def abandon(self) -> None:
         with contextlib.suppress(OSError):
             self._end(("abandon",))
+
+
+@contextlib.contextmanager
+def _sigint_deferred():
+    """Hold a Ctrl-C until the block is done, then raise it as usual. Python runs signal handlers in the main
+    thread whichever thread the kernel gave the signal to (a mask would not do: the field thread may get it),
+    so the handler is swapped for one that notes it; elsewhere than the main thread nothing is changed."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[tuple[int, object]] = []
+    before = signal.signal(signal.SIGINT, lambda signum, frame: caught.append((signum, frame)))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, before)
+        if caught:
+            if callable(before):
+                before(*caught[0])
+            elif before == signal.SIG_DFL:
+                raise KeyboardInterrupt
 
 
 def _serve(observer: McapObserver, conn, parents_end) -> None:

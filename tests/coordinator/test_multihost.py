@@ -173,7 +173,9 @@ def test_a_host_cut_off_mid_run_loses_its_robots_and_the_run_goes_on(tmp_path, l
     assert code == 0, stderr[-3000:]
     rec = read_recording(out)
     lost = [d for d in rec.diagnostics() if d.event == "robot lost"]
-    assert len(lost) == 1 and "robot 3, robot 4 lost" in lost[0].detail, [d.detail for d in lost]
-    assert 0 < lost[0].step < 300, "cut mid-run"
+    # one loss naming both, or two a step apart: the cut may fall between the two robots' messages of one step
+    named = " ".join(d.detail.split(" lost at")[0] for d in lost)
+    assert len(lost) in (1, 2) and "robot 3" in named and "robot 4" in named, [d.detail for d in lost]
+    assert 0 < lost[0].step < 300 and lost[-1].step - lost[0].step <= 1, "cut mid-run, both robots at once"
     truths = [t for t, _ in rec.truth_raw()]
     assert truths[0].ids == [1, 2, 3, 4] and truths[-1].ids == [1, 2] and truths[-1].step == 300

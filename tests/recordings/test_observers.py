@@ -92,3 +92,28 @@ def test_ctrl_c_in_plume_sim_finishes_the_recording(tmp_path):
     assert not rec.truncated, "the file was finished"
     steps = [t.step for t, _ in rec.truth_raw()]
     assert 0 < steps[-1] < 1000 and steps == list(range(steps[-1] + 1))
+
+
+def test_a_ctrl_c_during_a_send_neither_cuts_nor_repeats_the_batch(tmp_path):
+    """SIGINT arrives while a batch goes to the child: it waits until the frame is sent and the batch cleared, so
+    the `finish` after it sends nothing twice (each Truth once) and the file is complete."""
+    from services.coordinator.sim import simulate  # noqa: PLC0415
+
+    out = tmp_path / "once.mcap"
+    w = InChildProcess(McapObserver(out, producer="plume-sim"))
+    send, fired = w._conn.send_bytes, []
+
+    def interrupted_send(data):
+        if not fired and len(data) > 10_000:  # the first big batch: Ctrl-C in the middle of sending it
+            fired.append(True)
+            os.kill(os.getpid(), signal.SIGINT)
+        send(data)
+
+    w._conn.send_bytes = interrupted_send
+    with pytest.raises(KeyboardInterrupt):
+        simulate(_short(), observers=[w], collect=False)
+    w.finish("interrupted", False)
+    assert fired
+    rec = read_recording(out)
+    steps = [t.step for t, _ in rec.truth_raw()]
+    assert not rec.truncated and steps == list(range(len(steps))) and len(steps) > 1
