@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 
 import numba
+import numpy as np
 from numba import types
 
 _F, _I = types.float64, types.intp
@@ -119,3 +120,140 @@ def stage(src, dst, upx, umx, upy, umy, kx, ky, mask, source_c, fac, inv_s, keep
                 w = out[i] * inv_s + (row[i] + r[i] * fac) * keep
                 out[i] = source_c if m[i] else w
         h_lo, h_hi, fy_lo, fy_hi = h_hi, h_lo, fy_hi, fy_lo
+
+
+# -- the sensors (services.environment.sensors.FieldSampler.sample) ---------------------------------------------
+
+@numba.njit(types.void(types.float64[::1], _I, _F2, types.float64[::1], types.float64[::1], types.float64[::1],
+                       types.float64[::1], types.intp[::1], types.intp[::1], _F2, _F2, types.intp[:, ::1], _F2),
+            cache=True, nogil=True)
+def sample(coef, stride, basis, lo, hi, inv_h, uv, uv_offset, uv_stride, uv_shift, uv_hull, uv_last, points_out):
+    """Every reading of `FieldSampler.sample` at N points, in place: `points_out` (N, 8) holds x, y in columns
+    0-1 on entry and c, dc/dx, dc/dy, laplacian c, u, v in columns 0-5 on return.
+
+    The arithmetic of the numpy reference point by point (the same clamps, knot indices, basis rows
+    [1, u, u^2, u^3] @ basis and bilinear weights); the sums of the 4 x 4 spline nodes may be grouped
+    differently from numpy's matrix products, so it agrees with the reference to rounding, not bit for bit.
+    The velocity arrays are the sampler's: `uv_shift`, `uv_hull` and `uv_last` are (2, 2) [component, axis].
+    """
+    wx = np.empty((3, 4))
+    wy = np.empty((3, 4))
+    t = np.empty(2)
+    for n in range(points_out.shape[0]):
+        for a in range(2):
+            p = points_out[n, a]
+            p = lo[a] if p < lo[a] else p           # np.maximum(p, lo), then np.minimum(., hi)
+            p = hi[a] if p > hi[a] else p
+            t[a] = (p - lo[a]) * inv_h[a]
+        ix = 0
+        iy = 0
+        for a in range(2):
+            s = t[a] - 0.5
+            i0 = math.floor(s)
+            u = s - i0
+            u2 = u * u
+            u3 = u2 * u
+            w = wx if a == 0 else wy
+            for q in range(3):
+                for b in range(4):
+                    col = 4 * q + b
+                    w[q, b] = basis[0, col] + u * basis[1, col] + u2 * basis[2, col] + u3 * basis[3, col]
+            if a == 0:
+                ix = int(i0) + 1
+            else:
+                iy = int(i0) + 1
+        # M[q, r] = sum_a wy[q, a] sum_b C[a, b] wx[r, b]: the five derivatives the readings need
+        m00 = m01 = m02 = m10 = m20 = 0.0
+        for a in range(4):
+            row = (iy + a) * stride + ix
+            c0, c1, c2, c3 = coef[row], coef[row + 1], coef[row + 2], coef[row + 3]
+            r0 = c0 * wx[0, 0] + c1 * wx[0, 1] + c2 * wx[0, 2] + c3 * wx[0, 3]
+            r1 = c0 * wx[1, 0] + c1 * wx[1, 1] + c2 * wx[1, 2] + c3 * wx[1, 3]
+            r2 = c0 * wx[2, 0] + c1 * wx[2, 1] + c2 * wx[2, 2] + c3 * wx[2, 3]
+            m00 += wy[0, a] * r0
+            m01 += wy[0, a] * r1
+            m02 += wy[0, a] * r2
+            m10 += wy[1, a] * r0
+            m20 += wy[2, a] * r0
+        out = points_out[n]
+        out[0] = m00
+        out[1] = m01 * inv_h[0]
+        out[2] = m10 * inv_h[1]
+        out[3] = m02 * inv_h[0] * inv_h[0] + m20 * inv_h[1] * inv_h[1]
+        for comp in range(2):                       # bilinear u (comp 0) and v (comp 1) in their face grids
+            fx = t[0] - uv_shift[comp, 0]
+            fy = t[1] - uv_shift[comp, 1]
+            fx = 0.0 if fx < 0.0 else fx
+            fy = 0.0 if fy < 0.0 else fy
+            fx = uv_hull[comp, 0] if fx > uv_hull[comp, 0] else fx
+            fy = uv_hull[comp, 1] if fy > uv_hull[comp, 1] else fy
+            jx = min(int(fx), uv_last[comp, 0])
+            jy = min(int(fy), uv_last[comp, 1])
+            ax = fx - jx
+            ay = fy - jy
+            k = uv_offset[comp] + jy * uv_stride[comp] + jx
+            lo_v = uv[k] + ax * (uv[k + 1] - uv[k])
+            k += uv_stride[comp]
+            hi_v = uv[k] + ax * (uv[k + 1] - uv[k])
+            out[4 + comp] = lo_v + ay * (hi_v - lo_v)
+
+
+@numba.njit(types.void(_F2, types.float64[::1], types.float64[::1], types.float64[::1], types.float64[::1], _F2),
+            cache=True, nogil=True)
+def spline_coefficients(c, mx, cpx, my, cpy, coef):
+    """The cubic B-spline coefficients of `c` (ny, nx), evenly extended, into `coef` (ny + 4, nx + 4) with two
+    ghost rows and columns a side: what `scipy.ndimage.spline_filter(c, 3, mode="reflect")` gives, to rounding
+    (scipy starts its recursion from a truncated sum, a little off below about 15 cells; this solve is exact).
+
+    Along each axis the interpolation condition ``(a[i-1] + 4 a[i] + a[i+1]) / 6 = c[i]``, with the even
+    extension ``a[-1] = a[0]``, ``a[n] = a[n-1]``, is a tridiagonal system (5/6 in the two corners), solved by
+    the Thomas algorithm: `mx`, `my` are the inverses of its forward-sweep pivots and `cpx`, `cpy` its
+    back-substitution factors (`spline_factors`). The y pass runs over whole rows, so its inner loop is over
+    contiguous memory.
+    """
+    ny, nx = c.shape
+    off = 1.0 / 6.0
+    for j in range(ny):                             # x: each row on its own
+        out, src = coef[j + 2], c[j]
+        prev = 0.0
+        for i in range(nx):
+            prev = (src[i] - off * prev) * mx[i]
+            out[i + 2] = prev
+        for i in range(nx - 2, -1, -1):
+            out[i + 2] -= cpx[i] * out[i + 3]
+    out, m = coef[2], my[0]                         # y: whole rows at a time, row 0 with nothing below
+    for i in range(2, nx + 2):
+        out[i] = out[i] * m
+    for j in range(1, ny):
+        out, below, m = coef[j + 2], coef[j + 1], my[j]
+        for i in range(2, nx + 2):
+            out[i] = (out[i] - off * below[i]) * m
+    for j in range(ny - 2, -1, -1):
+        out, above, f = coef[j + 2], coef[j + 3], cpy[j]
+        for i in range(2, nx + 2):
+            out[i] -= f * above[i]
+    for i in range(2, nx + 2):                      # even ghosts: rows 1, 0 mirror rows 2, 3; the last two too
+        coef[1, i] = coef[2, i]
+        coef[0, i] = coef[3, i]
+        coef[ny + 2, i] = coef[ny + 1, i]
+        coef[ny + 3, i] = coef[ny, i]
+    for j in range(ny + 4):
+        r = coef[j]
+        r[1] = r[2]
+        r[0] = r[3]
+        r[nx + 2] = r[nx + 1]
+        r[nx + 3] = r[nx]
+
+
+def spline_factors(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The Thomas algorithm's inverse pivots and back-substitution factors of the n x n system of
+    `spline_coefficients` (diagonal 4/6, 5/6 in the corners, off-diagonals 1/6)."""
+    diag = np.full(n, 4.0 / 6.0)
+    diag[0] = diag[-1] = 5.0 / 6.0 if n > 1 else 1.0
+    off = 1.0 / 6.0
+    m, cp = np.empty(n), np.zeros(n)
+    m[0] = diag[0]
+    for i in range(1, n):
+        cp[i - 1] = off / m[i - 1]
+        m[i] = diag[i] - off * cp[i - 1]
+    return 1.0 / m, cp

@@ -165,3 +165,51 @@ def test_zero_noise_leaves_readings_unchanged(rng):
     s = add_noise(clean, Noise(), rng)
     for field in ("c", "grad_c", "laplacian_c", "v"):
         assert np.array_equal(getattr(s, field), getattr(clean, field))
+
+
+@pytest.mark.parametrize("nx, ny", [(200, 100), (41, 17)])
+def test_compiled_sampler_equals_the_numpy_reference(rng, nx, ny):
+    """The numba backend (Thomas solves for the coefficients, one loop over the points) gives the numpy
+    reference's readings (scipy's spline_filter and array code) to rounding, inside, on and outside the walls,
+    for a rough random field and a random face velocity, on grids whose sizes are not the paper's. (Below about
+    15 cells scipy's recursive filter starts from a truncated sum: 6e-7 off at 5 cells, see the next test.)"""
+    grid = Grid(0.0, 20.0, 0.0, 10.0, nx, ny)
+    c = rng.random((ny, nx))
+    vel = FaceVelocity(grid, rng.standard_normal((ny, nx + 1)), rng.standard_normal((ny + 1, nx)))
+    fast, ref = FieldSampler(grid, c, vel, backend="numba"), FieldSampler(grid, c, vel, backend="numpy")
+    assert np.abs(fast._coef - ref._coef).max() < 1e-14 * np.abs(ref._coef).max()
+    pts = np.column_stack([rng.uniform(-1.0, 21.0, 3000), rng.uniform(-1.0, 11.0, 3000)])
+    pts[:4] = [[0.0, 0.0], [20.0, 10.0], [grid.xc[1], grid.yc[0]], [grid.xf[2], grid.yf[1]]]
+    a, b = fast.sample(pts), ref.sample(pts)
+    for name in ("c", "grad_c", "laplacian_c", "v"):
+        got, want = getattr(a, name), getattr(b, name)
+        assert got.shape == want.shape
+        assert np.abs(got - want).max() <= 1e-13 * np.abs(want).max(), name
+    with pytest.raises(ValueError, match="backend"):
+        FieldSampler(grid, c, vel, backend="fortran")
+
+
+@pytest.mark.parametrize("nx, ny", [(37, 5), (6, 2), (3, 1)])
+def test_compiled_spline_interpolates_on_small_grids(rng, nx, ny):
+    """The defining property of the coefficients: the spline equals the field at every cell centre. The
+    tridiagonal solves hold it to rounding on any grid (scipy's filter is off by 6e-7 at 5 cells, 4e-4 at 2)."""
+    grid = Grid(0.0, 20.0, 0.0, 10.0, nx, ny)
+    c = rng.random((ny, nx))
+    X, Y = grid.centers()
+    sampler = FieldSampler(grid, c, FaceVelocity.zero(grid), backend="numba")
+    got = sampler.sample(np.column_stack([X.ravel(), Y.ravel()]))
+    assert np.abs(got.c - c.ravel()).max() < 1e-14
+
+
+def test_compiled_coefficients_read_nothing_but_the_field(rng):
+    """Every coefficient, ghosts included, comes from the field: an output buffer full of NaN (what np.empty may
+    hold) or of zeros gives the same coefficients. (A pass that read the buffer's first ghost row times 0 once
+    let garbage through as NaN, at step 951 of a run.)"""
+    from services.environment import kernels
+
+    c = rng.random((17, 41))
+    fx, fy = kernels.spline_factors(41), kernels.spline_factors(17)
+    a, b = np.full((21, 45), np.nan), np.zeros((21, 45))
+    kernels.spline_coefficients(c, *fx, *fy, a)
+    kernels.spline_coefficients(c, *fx, *fy, b)
+    assert np.isfinite(a).all() and np.array_equal(a, b)
