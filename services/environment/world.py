@@ -96,25 +96,26 @@ class World:
                                f"{self.field_steps - self.deploy_steps}: cannot observe step {k}")
         t = self.step_time(k)
         sample = self.sampler().sample(self.x) if self.ids else None
-        truth = Truth(step=k, t=t, ids=list(self.ids), x=[Vec2(float(a), float(b)) for a, b in self.x],
-                      theta=[float(a) for a in self.theta],
-                      c=[] if sample is None else [float(a) for a in sample.c], c0=self.sc.robots.control.c0)
-        return truth, self._sensors(k, t, sample)
+        x, theta = self.x.tolist(), self.theta.tolist()  # Python floats, once for all robots
+        truth = Truth(step=k, t=t, ids=list(self.ids), x=[Vec2(a, b) for a, b in x], theta=theta,
+                      c=[] if sample is None else sample.c.tolist(), c0=self.sc.robots.control.c0)
+        return truth, self._sensors(k, t, sample, x, theta)
 
-    def _sensors(self, k: int, t: float, sample: Sample | None) -> list[Sensors]:
-        out = []
+    def _sensors(self, k: int, t: float, sample: Sample | None, x: list, theta: list) -> list[Sensors]:
         noise = self.sc.robots.noise
-        for j, rid in enumerate(self.ids):
-            s = Sample(c=sample.c[j:j + 1], grad_c=sample.grad_c[j:j + 1], laplacian_c=sample.laplacian_c[j:j + 1],
-                       v=sample.v[j:j + 1])
-            if noise.c or noise.grad_c or noise.laplacian_c or noise.v:
-                s = add_noise(s, noise, np.random.default_rng([self.sc.seed, k, rid]))
-            out.append(Sensors(step=k, t=t, id=rid, x=Vec2(float(self.x[j, 0]), float(self.x[j, 1])),
-                               theta=float(self.theta[j]), c=float(s.c[0]),
-                               grad_c=Vec2(float(s.grad_c[0, 0]), float(s.grad_c[0, 1])),
-                               laplacian_c=float(s.laplacian_c[0]),
-                               v=Vec2(float(s.v[0, 0]), float(s.v[0, 1])), epoch=self.epoch))
-        return out
+        if sample is not None and (noise.c or noise.grad_c or noise.laplacian_c or noise.v):
+            noisy = [add_noise(Sample(c=sample.c[j:j + 1], grad_c=sample.grad_c[j:j + 1],
+                                      laplacian_c=sample.laplacian_c[j:j + 1], v=sample.v[j:j + 1]),
+                               noise, np.random.default_rng([self.sc.seed, k, rid])) for j, rid in enumerate(self.ids)]
+            sample = Sample(c=np.concatenate([s.c for s in noisy]), grad_c=np.concatenate([s.grad_c for s in noisy]),
+                            laplacian_c=np.concatenate([s.laplacian_c for s in noisy]),
+                            v=np.concatenate([s.v for s in noisy]))
+        if sample is None:
+            return []
+        c, grad, lap, v = sample.c.tolist(), sample.grad_c.tolist(), sample.laplacian_c.tolist(), sample.v.tolist()
+        epoch = self.epoch
+        return [Sensors(step=k, t=t, id=rid, x=Vec2(*x[j]), theta=theta[j], c=c[j], grad_c=Vec2(*grad[j]),
+                        laplacian_c=lap[j], v=Vec2(*v[j]), epoch=epoch) for j, rid in enumerate(self.ids)]
 
     def apply(self, cmds: Sequence[Command]) -> None:
         """Integrate (2) over dt with each robot's tau and yaw rate r (explicit Euler, robot order)."""
