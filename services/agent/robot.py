@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from typing import NamedTuple
 
 import msgspec
 
@@ -58,6 +59,16 @@ def place_in(ids: Sequence[int], robot_id: int) -> Place:
     return Place("follower", prev, nxt, None, n)
 
 
+class Plan(NamedTuple):
+    """What the chain decides for one step: the chain in force, whom the step's NeighbourMsg go to, whose
+    messages of the step before it needs, and the robot's Place (None before the first chain)."""
+
+    ids: tuple[int, ...]
+    neighbours: tuple[int, ...]
+    expects: frozenset[int]
+    place: Place | None
+
+
 class Robot:
     """A controller stepped by messages, with its chain (`set_topology`) and the lock-step checks."""
 
@@ -68,6 +79,7 @@ class Robot:
         self._payload_dec = msgspec.json.Decoder(spec.payload)
         self._telemetry_dec = msgspec.json.Decoder(spec.telemetry)
         self._chains: list[tuple[int, tuple[int, ...]]] = []  # (from step, ids), steps increasing
+        self._steady: tuple[int, Plan] | None = None  # (s0, the plan of every step > s0) of the latest chain
         self._last_step: int | None = None
 
     # -- topology ------------------------------------------------------------------------------------
@@ -90,19 +102,38 @@ class Robot:
         if step < 0 or (self._last_step is not None and step <= self._last_step):
             raise ValueError(f"topology for step {step}: robot {self.robot_id} has computed {self._last_step}")
         self._chains = [(s0, c) for s0, c in self._chains if s0 < step] + [(int(step), ids)]
+        self._steady = (int(step), self._plan(int(step) + 1))
 
-    def chain_at(self, step: int) -> tuple[int, ...]:
-        """The chain in force at `step` (empty before the first one)."""
+    def plan(self, step: int) -> Plan:
+        """The chain's decisions for `step`: the same for every step after the latest chain's first, so kept."""
+        steady = self._steady
+        if steady is not None and step > steady[0]:
+            return steady[1]
+        return self._plan(step)
+
+    def _plan(self, step: int) -> Plan:
+        ids = self._chain_at(step)
+        if not ids:
+            return Plan((), (), frozenset(), None)
+        before = self._chain_at(step - 1)
+        nb = chain_neighbours(ids, self.robot_id)
+        nb_before = chain_neighbours(before, self.robot_id) if before else ()
+        return Plan(ids, nb, frozenset(nb) & frozenset(nb_before), place_in(ids, self.robot_id))
+
+    def _chain_at(self, step: int) -> tuple[int, ...]:
         ids: tuple[int, ...] = ()
         for s0, c in self._chains:
             if s0 <= step:
                 ids = c
         return ids
 
+    def chain_at(self, step: int) -> tuple[int, ...]:
+        """The chain in force at `step` (empty before the first one)."""
+        return self.plan(step).ids
+
     def neighbours_at(self, step: int) -> tuple[int, ...]:
         """Who this robot sends its NeighbourMsg of `step` to."""
-        ids = self.chain_at(step)
-        return chain_neighbours(ids, self.robot_id) if ids else ()
+        return self.plan(step).neighbours
 
     @property
     def neighbours(self) -> tuple[int, ...]:
@@ -111,8 +142,8 @@ class Robot:
 
     def role_at(self, step: int) -> str:
         """"single" | "first" | "last" | "follower" ("" before the first chain)."""
-        ids = self.chain_at(step)
-        return place_in(ids, self.robot_id).role if ids else ""
+        place = self.plan(step).place
+        return place.role if place is not None else ""
 
     def expects(self, step: int) -> frozenset[int]:
         """Senders whose NeighbourMsg of step - 1 this robot needs before computing `step`.
@@ -121,9 +152,10 @@ class Robot:
         step 0, and at the first step of a new chain only those that were neighbours already (the relation
         is symmetric, so they are exactly those who sent to it at step - 1).
         """
-        if not self.chain_at(step):
+        p = self.plan(step)
+        if not p.ids:
             raise ValueError(f"robot {self.robot_id}: no topology for step {step}")
-        return frozenset(self.neighbours_at(step)) & frozenset(self.neighbours_at(step - 1))
+        return p.expects
 
     # -- step ------------------------------------------------------------------------------------------
     def step(self, s: m.Sensors, inbox: Mapping[int, m.NeighbourMsg]) -> tuple[m.Command, list[m.NeighbourMsg]]:
@@ -133,18 +165,18 @@ class Robot:
         sender is missing, a message is of another step or not addressed to this robot, or steps are
         skipped or repeated; ControllerFailed when the controller fails.
         """
-        got = self._check(s, inbox)
-        ids = self.chain_at(s.step)
+        p = self.plan(s.step)
+        got = self._check(s, inbox, p)
         payloads = {j: self._payload_of(msg) for j, msg in got.items()}
         try:
-            out = self.controller.step(s, payloads, place_in(ids, self.robot_id))
+            out = self.controller.step(s, payloads, p.place)
         except Exception as e:
             raise self._fault(s, f"{type(e).__name__}: {e}") from None
         move, payload, telemetry = self._outputs(s, out)
         self._last_step = s.step
         cmd = m.Command(step=s.step, t=s.t, id=self.robot_id, tau=move.tau, r=move.r, telemetry=telemetry)
         msgs = [m.NeighbourMsg(step=s.step, t=s.t, sender=self.robot_id, receiver=j, kind=self.kind,
-                               payload=payload) for j in self.neighbours_at(s.step)]
+                               payload=payload) for j in p.neighbours]
         return cmd, msgs
 
     def _payload_of(self, msg: m.NeighbourMsg) -> object:
@@ -180,14 +212,16 @@ class Robot:
             checked.append(msgspec.to_builtins(value))
         return move, checked[0], checked[1]
 
-    def _check(self, s: m.Sensors, inbox: Mapping[int, m.NeighbourMsg]) -> dict[int, m.NeighbourMsg]:
+    def _check(self, s: m.Sensors, inbox: Mapping[int, m.NeighbourMsg], p: Plan) -> dict[int, m.NeighbourMsg]:
         if s.id != self.robot_id:
             raise ValueError(f"robot {self.robot_id} got the sensors of robot {s.id}")
         if self._last_step is not None and s.step != self._last_step + 1:
             raise ValueError(f"robot {self.robot_id}: step {s.step} after step {self._last_step}")
-        need = self.expects(s.step)
-        missing = sorted(need - inbox.keys())
-        if missing:
+        if not p.ids:
+            raise ValueError(f"robot {self.robot_id}: no topology for step {s.step}")
+        need = p.expects
+        if not need.issubset(inbox.keys()):
+            missing = sorted(need - inbox.keys())
             raise ValueError(f"robot {self.robot_id}, step {s.step}: no message from {missing}")
         for sender, msg in inbox.items():
             if msg.step != s.step - 1 or msg.sender != sender or msg.receiver != self.robot_id:
