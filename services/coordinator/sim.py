@@ -37,6 +37,8 @@ from services.cli import Parser, add_scenario_args, default_out, guarded, scenar
 from services.environment.world import World
 from services.errors import EXIT_FAILED, UsageError
 
+SWITCH_INTERVAL_S = 5e-5
+
 
 class Observer(Protocol):
     """What the run loop tells an observer: the start, every message as it would cross the bus, the end."""
@@ -121,6 +123,14 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
     for o in watchers:
         o.start(sc, members)
     counted = [0]
+    known: dict[tuple, str] = {}
+
+    def key_of(row: str, i: int, j: int | None = None) -> str:  # the same few keys every step: spelled once
+        try:
+            return known[row, i, j]
+        except KeyError:
+            known[row, i, j] = key = keys(row, i=i) if j is None else keys(row, i=i, j=j)
+            return key
 
     def put(key: str, kind: type, msg: msgspec.Struct) -> msgspec.Struct:
         data = m.encode(msg)
@@ -137,6 +147,11 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
     # the GIL) while the robots compute step k; it is joined before the field is read again
     field_thread = ThreadPoolExecutor(1, thread_name_prefix="plume-field")
     advancing: Future | None = None
+    # between its kernels the field thread takes the GIL for microseconds, a dozen times a step: at CPython's
+    # 5 ms switch interval each time it waits for the robots' Python to give the GIL up, and the step ran no
+    # faster than without the thread (5.3 s against 5.1 s; 3.8 s at 50 us)
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
         for k in range(steps + 1):
             if advancing is not None:
@@ -153,12 +168,11 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
             nxt: dict[int, dict[int, m.NeighbourMsg]] = {i: {} for i in world.ids}
             cmds = []
             for reading in sensors:
-                s = put(keys("sensors", i=reading.id), m.Sensors, reading)
-                robot = robots[s.id]
-                cmd, outs = robot.step(s, {j: inbox[s.id][j] for j in robot.expects(k)})
+                s = put(key_of("sensors", reading.id), m.Sensors, reading)
+                cmd, outs = robots[s.id].step(s, inbox[s.id])  # it reads the messages its chain expects
                 for o in outs:  # as the robot process does: its neighbours first, then its command
-                    nxt[o.receiver][o.sender] = put(keys("neighbour", i=o.receiver, j=o.sender), m.NeighbourMsg, o)
-                cmds.append(put(keys("cmd", i=s.id), m.Command, cmd))
+                    nxt[o.receiver][o.sender] = put(key_of("neighbour", o.receiver, o.sender), m.NeighbourMsg, o)
+                cmds.append(put(key_of("cmd", s.id), m.Command, cmd))
             world.apply(cmds)
             inbox = nxt
     except ControllerFailed as e:
@@ -168,6 +182,7 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
                                                              detail=reason))
     finally:
         field_thread.shutdown(wait=True)
+        sys.setswitchinterval(interval)
     put(keys("stop"), m.Stop, m.Stop(step=k, t=world.step_time(k), reason=reason, ok=ok))
     for o in watchers:
         o.finish(reason, ok)

@@ -97,7 +97,7 @@ def test_ctrl_c_in_plume_sim_finishes_the_recording(tmp_path):
 def test_a_ctrl_c_during_a_send_neither_cuts_nor_repeats_the_batch(tmp_path):
     """SIGINT arrives while a batch goes to the child: it waits until the frame is sent and the batch cleared, so
     the `finish` after it sends nothing twice (each Truth once) and the file is complete."""
-    from services.coordinator.sim import simulate  # noqa: PLC0415
+    from services.coordinator.sim import simulate
 
     out = tmp_path / "once.mcap"
     w = InChildProcess(McapObserver(out, producer="plume-sim"))
