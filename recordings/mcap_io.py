@@ -19,9 +19,10 @@ from typing import IO, NamedTuple
 
 import msgspec
 import numpy as np
+from mcap import _chunk_builder as mcap_chunk_builder
 from mcap import writer as mcap_writer
 from mcap.reader import SeekingReader
-from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, DataEnd, Footer, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -33,6 +34,39 @@ MAGIC = b"\x89MCAP0\r\n"
 JSON, JSONSCHEMA = "json", "jsonschema"
 DEFAULT_CHUNK_SIZE = 1024 * 1024
 ZSTD_LEVEL = 6  # a tenth smaller than zstandard's default 3 on this traffic, at about 2 us more per message
+
+
+class _MessageIndex(MessageIndex):
+    """A message index record packed in one `struct.pack` (mcap writes it as two writes per message)."""
+
+    def write(self, stream) -> None:
+        n = len(self.records)
+        stream.write(struct.pack(f"<BQHI{2 * n}Q", 0x07, 6 + 16 * n, self.channel_id, 16 * n,
+                                 *(v for pair in self.records for v in pair)))
+
+
+class _ChunkBuilder(mcap_chunk_builder.ChunkBuilder):
+    """mcap's chunk builder with a message record, and each message index, packed in one `struct.pack` instead
+    of a write per field and a seek back (the writer's hot path); the same bytes (a test compares the files).
+    Lent to `mcap.writer` as `_Zstd` is, since its Writer takes no builder."""
+
+    _HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
+    _BASE = _HEAD.size - 9
+
+    def add_message(self, message: Message) -> None:
+        lt, cid = message.log_time, message.channel_id
+        if self.num_messages == 0 or lt < self.message_start_time:
+            self.message_start_time = lt
+        self.message_end_time = max(self.message_end_time, lt)
+        index = self.message_indices.get(cid)
+        if index is None:
+            index = self.message_indices[cid] = _MessageIndex(channel_id=cid, records=[])
+        w = self.record_writer
+        index.records.append((lt, w.count))
+        self.num_messages += 1
+        data = message.data
+        w.write(self._HEAD.pack(0x05, self._BASE + len(data), cid, message.sequence, lt, message.publish_time))
+        w.write(data)
 
 
 class _Zstd:
@@ -131,6 +165,7 @@ class RecordingWriter:
         comp = _best_compression() if compression is None else compression
         if comp == CompressionType.ZSTD and not isinstance(mcap_writer.zstandard, _Zstd):
             mcap_writer.zstandard = _Zstd(ZSTD_LEVEL)
+        mcap_writer.ChunkBuilder = _ChunkBuilder
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=comp)
         self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[str, tuple[int, str]] = {}  # topic -> (channel id, schema name)
