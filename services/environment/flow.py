@@ -26,8 +26,7 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.linalg import splu
+import scipy  # sparse loads on first use: only the evolving flow needs it
 
 from schemas.scenario import Flow, Scenario, ScenarioError
 from services.environment import flow_cache, steady
@@ -85,8 +84,8 @@ def time_step(grid: Grid, re: float, speed: float, cfl: float = CFL, viscous: fl
 _k1 = steady.laplacian_1d
 
 
-def _factor(a: sp.spmatrix):  # -> scipy's SuperLU, which has no public type
-    return splu(sp.csc_matrix(a), permc_spec="MMD_AT_PLUS_A")
+def _factor(a: scipy.sparse.spmatrix):  # -> scipy's SuperLU, which has no public type
+    return scipy.sparse.linalg.splu(scipy.sparse.csc_matrix(a), permc_spec="MMD_AT_PLUS_A")
 
 
 class ProjectionStepper:
@@ -107,10 +106,11 @@ class ProjectionStepper:
         self.grid, self.re, self.walls, self.dt = grid, float(re), walls, float(dt)
         nx, ny, hx, hy = grid.nx, grid.ny, grid.hx, grid.hy
         a = dt / re
-        eye = sp.identity
-        lap_u = sp.kron(eye(ny), _k1(nx - 1, hx, 2)) + sp.kron(_k1(ny, hy, 3), eye(nx - 1))
-        lap_v = sp.kron(eye(ny - 1), _k1(nx, hx, 3)) + sp.kron(_k1(ny - 1, hy, 2), eye(nx))
-        lap_p = sp.lil_matrix(sp.kron(eye(ny), _k1(nx, hx, 1)) + sp.kron(_k1(ny, hy, 1), eye(nx)))
+        eye = scipy.sparse.identity
+        lap_u = scipy.sparse.kron(eye(ny), _k1(nx - 1, hx, 2)) + scipy.sparse.kron(_k1(ny, hy, 3), eye(nx - 1))
+        lap_v = scipy.sparse.kron(eye(ny - 1), _k1(nx, hx, 3)) + scipy.sparse.kron(_k1(ny - 1, hy, 2), eye(nx))
+        kron = scipy.sparse.kron
+        lap_p = scipy.sparse.lil_matrix(kron(eye(ny), _k1(nx, hx, 1)) + kron(_k1(ny, hy, 1), eye(nx)))
         lap_p[0, 0] *= 1.5  # Seibold's pin: exact (p[0, 0] = 0) because the right-hand side sums to zero
         self._solve_u = _factor(eye(lap_u.shape[0]) + a * lap_u).solve
         self._solve_v = _factor(eye(lap_v.shape[0]) + a * lap_v).solve

@@ -36,8 +36,10 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.linalg import LinearOperator, gmres, splu
+
+# scipy's sparse matrices and solvers load on first use (its lazy submodules): a run whose flow is in the cache
+# never pays their import (0.3 s)
+import scipy
 
 from services.environment.grid import Grid
 
@@ -63,47 +65,47 @@ class WallSpeeds(Protocol):
     v_west: float
 
 
-def _eye(n: int) -> sp.csr_matrix:
-    return sp.identity(n, format="csr")
+def _eye(n: int) -> scipy.sparse.csr_matrix:
+    return scipy.sparse.identity(n, format="csr")
 
 
-def _kron(a: sp.spmatrix, b: sp.spmatrix) -> sp.csr_matrix:
-    return sp.kron(a, b, format="csr")
+def _kron(a: scipy.sparse.spmatrix, b: scipy.sparse.spmatrix) -> scipy.sparse.csr_matrix:
+    return scipy.sparse.kron(a, b, format="csr")
 
 
-def _pair(n: int, lo: float, hi: float) -> sp.csr_matrix:
+def _pair(n: int, lo: float, hi: float) -> scipy.sparse.csr_matrix:
     """(n - 1, n): lo f[i] + hi f[i + 1]."""
-    return sp.diags([lo, hi], [0, 1], shape=(n - 1, n), format="csr")
+    return scipy.sparse.diags([lo, hi], [0, 1], shape=(n - 1, n), format="csr")
 
 
-def _avg(n: int) -> sp.csr_matrix:
+def _avg(n: int) -> scipy.sparse.csr_matrix:
     return _pair(n, 0.5, 0.5)
 
 
-def _half(n: int) -> sp.csr_matrix:
+def _half(n: int) -> scipy.sparse.csr_matrix:
     """Half the difference, as in Seibold's upwind term."""
     return _pair(n, -0.5, 0.5)
 
 
-def _dif(n: int) -> sp.csr_matrix:
+def _dif(n: int) -> scipy.sparse.csr_matrix:
     return _pair(n, -1.0, 1.0)
 
 
-def _pad(n: int) -> sp.csr_matrix:
+def _pad(n: int) -> scipy.sparse.csr_matrix:
     """(n + 2, n): n interior values with a zero at each end (the normal velocity on the walls)."""
-    return sp.eye(n + 2, n, k=-1, format="csr")
+    return scipy.sparse.eye(n + 2, n, k=-1, format="csr")
 
 
-def _ghost(n: int) -> sp.csr_matrix:
+def _ghost(n: int) -> scipy.sparse.csr_matrix:
     """(n + 2, n): n values with a ghost at each end, -f (the constant part 2 f_wall is added apart)."""
-    g = sp.lil_matrix(_pad(n))
+    g = scipy.sparse.lil_matrix(_pad(n))
     g[0, 0] = g[n + 1, n - 1] = -1.0
     return g.tocsr()
 
 
-def _inner(n: int) -> sp.csr_matrix:
+def _inner(n: int) -> scipy.sparse.csr_matrix:
     """(n - 2, n): drop the first and last values."""
-    return sp.eye(n - 2, n, k=1, format="csr")
+    return scipy.sparse.eye(n - 2, n, k=1, format="csr")
 
 
 def _ends(n: int, lo: float, hi: float) -> np.ndarray:
@@ -113,28 +115,30 @@ def _ends(n: int, lo: float, hi: float) -> np.ndarray:
     return e
 
 
-def _side_by_side(m: sp.spmatrix, before: int, after: int) -> sp.csr_matrix:
+def _side_by_side(m: scipy.sparse.spmatrix, before: int, after: int) -> scipy.sparse.csr_matrix:
     """[0 m 0] with `before` and `after` zero columns: m acting on one block of x = [U, V]."""
-    return sp.hstack([sp.csr_matrix((m.shape[0], before)), m, sp.csr_matrix((m.shape[0], after))], format="csr")
+    zeros = scipy.sparse.csr_matrix
+    return scipy.sparse.hstack([zeros((m.shape[0], before)), m, zeros((m.shape[0], after))], format="csr")
 
 
-def _stacked(m: sp.spmatrix, above: int, below: int) -> sp.csr_matrix:
+def _stacked(m: scipy.sparse.spmatrix, above: int, below: int) -> scipy.sparse.csr_matrix:
     """[0; m; 0] with `above` and `below` zero rows: m writing one block of the momentum residual."""
-    return sp.vstack([sp.csr_matrix((above, m.shape[1])), m, sp.csr_matrix((below, m.shape[1]))], format="csr")
+    zeros = scipy.sparse.csr_matrix
+    return scipy.sparse.vstack([zeros((above, m.shape[1])), m, zeros((below, m.shape[1]))], format="csr")
 
 
-def laplacian_1d(n: int, h: float, end: float) -> sp.csr_matrix:
+def laplacian_1d(n: int, h: float, end: float) -> scipy.sparse.csr_matrix:
     """1-D -d^2/dx^2, (n, n), end rows `end`: 1 Neumann, 2 Dirichlet on the node, 3 Dirichlet midway (the
     projection method's matrices in `flow` are built from it too)."""
     d = np.full(n, 2.0)
     d[0] = d[-1] = end
     off = -np.ones(n - 1)
-    return sp.diags([off, d, off], [-1, 0, 1], format="csr") / h**2
+    return scipy.sparse.diags([off, d, off], [-1, 0, 1], format="csr") / h**2
 
 
-def _factor(a: sp.spmatrix):  # -> scipy's SuperLU, which has no public type
+def _factor(a: scipy.sparse.spmatrix):  # -> scipy's SuperLU, which has no public type
     """LU of a structurally symmetric, diagonally strong matrix: symmetric ordering, diagonal pivots."""
-    return splu(sp.csc_matrix(a), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+    return scipy.sparse.linalg.splu(scipy.sparse.csc_matrix(a), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                 options={"SymmetricMode": True})
 
 
@@ -142,7 +146,7 @@ def _factor(a: sp.spmatrix):  # -> scipy's SuperLU, which has no public type
 class _Affine:
     """x -> m x + c: a face-velocity average or half-difference, with the ghost values' constant part."""
 
-    m: sp.csr_matrix
+    m: scipy.sparse.csr_matrix
     c: np.ndarray | float = 0.0
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
@@ -153,7 +157,7 @@ class _Affine:
 class _Flux:
     """One of Seibold's four fluxes, f = a b - gamma |s| d, and `div`, its difference onto the faces."""
 
-    div: sp.csr_matrix
+    div: scipy.sparse.csr_matrix
     a: _Affine
     b: _Affine
     s: _Affine
@@ -172,14 +176,14 @@ class SteadySystem:
         self.n_u, self.n_v = ny * (nx - 1), (ny - 1) * nx
         a_u = _kron(_eye(ny), laplacian_1d(nx - 1, hx, 2)) + _kron(laplacian_1d(ny, hy, 3), _eye(nx - 1))
         a_v = _kron(_eye(ny - 1), laplacian_1d(nx, hx, 3)) + _kron(laplacian_1d(ny - 1, hy, 2), _eye(nx))
-        self.a = sp.block_diag([a_u, a_v], format="csr")
+        self.a = scipy.sparse.block_diag([a_u, a_v], format="csr")
         b_u, b_v = np.zeros((ny, nx - 1)), np.zeros((ny - 1, nx))  # the ghosts' 2 u_wall / h^2
         b_u[0], b_u[-1] = 2.0 * walls.u_south / hy**2, 2.0 * walls.u_north / hy**2
         b_v[:, 0], b_v[:, -1] = 2.0 * walls.v_west / hx**2, 2.0 * walls.v_east / hx**2
         self.b = np.r_[b_u.ravel(), b_v.ravel()]
-        self.g = sp.vstack([_kron(_eye(ny), _dif(nx)) / hx, _kron(_dif(ny), _eye(nx)) / hy],
+        self.g = scipy.sparse.vstack([_kron(_eye(ny), _dif(nx)) / hx, _kron(_dif(ny), _eye(nx)) / hy],
                            format="csr")
-        self.c = sp.vstack([_kron(_dif(ny + 1) @ _pad(ny - 1), _eye(nx - 1)) / hy,
+        self.c = scipy.sparse.vstack([_kron(_dif(ny + 1) @ _pad(ny - 1), _eye(nx - 1)) / hy,
                             -_kron(_eye(ny - 1), _dif(nx + 1) @ _pad(nx - 1)) / hx], format="csr")
         self.ct = self.c.T.tocsr()
         self.fluxes = self._fluxes()
@@ -222,9 +226,9 @@ class SteadySystem:
             out += f.div @ (b * wa + a * wb - self.gamma * (np.sign(s) * d * ws + np.abs(s) * wd))
         return out
 
-    def momentum_jacobian(self, x: np.ndarray) -> sp.csr_matrix:
+    def momentum_jacobian(self, x: np.ndarray) -> scipy.sparse.csr_matrix:
         """d momentum / dx at x as a sparse matrix."""
-        jac, dg = self.nu * self.a, sp.diags
+        jac, dg = self.nu * self.a, scipy.sparse.diags
         for f in self.fluxes:
             a, b, s, d = f.a(x), f.b(x), f.s(x), f.d(x)
             dflux = dg(b) @ f.a.m + dg(a) @ f.b.m - self.gamma * (dg(np.sign(s) * d) @ f.s.m + dg(np.abs(s)) @ f.d.m)
@@ -235,13 +239,14 @@ class SteadySystem:
         """R(psi) = C^T momentum(C psi)."""
         return self.ct @ self.momentum(self.c @ psi)
 
-    def jacobian(self, psi: np.ndarray) -> sp.csr_matrix:
+    def jacobian(self, psi: np.ndarray) -> scipy.sparse.csr_matrix:
         return self.ct @ self.momentum_jacobian(self.c @ psi) @ self.c
 
-    def jacobian_operator(self, psi: np.ndarray) -> LinearOperator:
+    def jacobian_operator(self, psi: np.ndarray) -> scipy.sparse.linalg.LinearOperator:
         x = self.c @ psi
         n = psi.size
-        return LinearOperator((n, n), lambda d: self.ct @ self.momentum_jvp(x, self.c @ np.ravel(d)))
+        return scipy.sparse.linalg.LinearOperator((n, n),
+                                                  lambda d: self.ct @ self.momentum_jvp(x, self.c @ np.ravel(d)))
 
     def stokes(self) -> np.ndarray:
         """psi of the Stokes flow (N = 0): C^T nu A C psi = C^T nu b."""
@@ -324,15 +329,15 @@ def interpolate(coarse: Grid, psi: np.ndarray, fine: Grid) -> np.ndarray:
     return (_cubic(coarse.yf, fine.yf[1:-1]) @ full @ _cubic(coarse.xf, fine.xf[1:-1]).T).ravel()
 
 
-def _gmres(op: LinearOperator, r: np.ndarray, lu) -> tuple[np.ndarray, int, bool]:
+def _gmres(op: scipy.sparse.linalg.LinearOperator, r: np.ndarray, lu) -> tuple[np.ndarray, int, bool]:
     """op d = r by GMRES on lu^-1 op d = lu^-1 r, to GMRES_RTOL within GMRES_MAX iterations; (d, its, ok).
 
     Preconditioned explicitly, so the tolerance is on lu^-1 (r - op d), about the error of d when lu is
     near op: the accuracy of the Newton step itself.
     """
     its: list[float] = []
-    pre = LinearOperator(op.shape, lambda w: lu.solve(op @ w))
-    d, info = gmres(pre, lu.solve(r), rtol=GMRES_RTOL, atol=0.0, restart=GMRES_MAX, maxiter=1,
+    pre = scipy.sparse.linalg.LinearOperator(op.shape, lambda w: lu.solve(op @ w))
+    d, info = scipy.sparse.linalg.gmres(pre, lu.solve(r), rtol=GMRES_RTOL, atol=0.0, restart=GMRES_MAX, maxiter=1,
                     callback=its.append, callback_type="pr_norm")
     return d, len(its), info == 0
 
