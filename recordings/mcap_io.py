@@ -19,7 +19,6 @@ from typing import IO, NamedTuple
 
 import msgspec
 import numpy as np
-from mcap import _chunk_builder as mcap_chunk_builder
 from mcap import writer as mcap_writer
 from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, DataEnd, Footer, Message, MessageIndex, Metadata, Schema
@@ -33,7 +32,9 @@ from schemas.wire import schema_bytes, title
 MAGIC = b"\x89MCAP0\r\n"
 JSON, JSONSCHEMA = "json", "jsonschema"
 DEFAULT_CHUNK_SIZE = 1024 * 1024
-ZSTD_LEVEL = 6  # a tenth smaller than zstandard's default 3 on this traffic, at about 2 us more per message
+# zstd's fastest level: on a paper-multi recording (42 MB of records) level 1 gives 11.5 MB in 0.15 s, the default
+# 3 11.9 MB in 0.25 s, level 6 11.4 MB in 0.69 s (compression was half the writer's time at 6)
+ZSTD_LEVEL = 1
 
 
 class _MessageIndex(MessageIndex):
@@ -45,28 +46,39 @@ class _MessageIndex(MessageIndex):
                                  *(v for pair in self.records for v in pair)))
 
 
-class _ChunkBuilder(mcap_chunk_builder.ChunkBuilder):
-    """mcap's chunk builder with a message record, and each message index, packed in one `struct.pack` instead
-    of a write per field and a seek back (the writer's hot path); the same bytes (a test compares the files).
-    Lent to `mcap.writer` as `_Zstd` is, since its Writer takes no builder."""
+class _Writer(Writer):
+    """mcap's Writer with its hot path, `add_message`, packing a message record in one `struct.pack` straight into
+    the open chunk (mcap makes a Message object and writes it field by field, with a seek back for its length);
+    every other record is mcap's own. It reaches into the Writer's private state (its statistics, chunk builder
+    and chunk size), so a test checks that it writes mcap's own bytes, and fails if a new mcap changes them."""
 
     _HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
     _BASE = _HEAD.size - 9
 
-    def add_message(self, message: Message) -> None:
-        lt, cid = message.log_time, message.channel_id
-        if self.num_messages == 0 or lt < self.message_start_time:
-            self.message_start_time = lt
-        self.message_end_time = max(self.message_end_time, lt)
-        index = self.message_indices.get(cid)
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
+        cb = self._Writer__chunk_builder
+        if cb is None:
+            super().add_message(channel_id, log_time, data, publish_time, sequence)
+            return
+        stats = self._Writer__statistics
+        if stats.message_count == 0 or log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        stats.message_end_time = max(stats.message_end_time, log_time)
+        stats.channel_message_counts[channel_id] += 1
+        stats.message_count += 1
+        if cb.num_messages == 0 or log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        cb.message_end_time = max(cb.message_end_time, log_time)
+        index = cb.message_indices.get(channel_id)
         if index is None:
-            index = self.message_indices[cid] = _MessageIndex(channel_id=cid, records=[])
-        w = self.record_writer
-        index.records.append((lt, w.count))
-        self.num_messages += 1
-        data = message.data
-        w.write(self._HEAD.pack(0x05, self._BASE + len(data), cid, message.sequence, lt, message.publish_time))
+            index = cb.message_indices[channel_id] = _MessageIndex(channel_id=channel_id, records=[])
+        w = cb.record_writer
+        index.records.append((log_time, w.count))
+        cb.num_messages += 1
+        w.write(self._HEAD.pack(0x05, self._BASE + len(data), channel_id, sequence, log_time, publish_time))
         w.write(data)
+        if w.count > self._Writer__chunk_size:
+            self._Writer__finalize_chunk()
 
 
 class _Zstd:
@@ -165,8 +177,7 @@ class RecordingWriter:
         comp = _best_compression() if compression is None else compression
         if comp == CompressionType.ZSTD and not isinstance(mcap_writer.zstandard, _Zstd):
             mcap_writer.zstandard = _Zstd(ZSTD_LEVEL)
-        mcap_writer.ChunkBuilder = _ChunkBuilder
-        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=comp)
+        self._writer = _Writer(self._stream, chunk_size=chunk_size, compression=comp)
         self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[str, tuple[int, str]] = {}  # topic -> (channel id, schema name)
         self._counts: dict[str, int] = {}

@@ -12,9 +12,9 @@ from mcap.data_stream import ReadDataStream
 from mcap.reader import SeekingReader
 from mcap.records import Chunk, Footer, Message
 from mcap.stream_reader import breakup_chunk
-from mcap.writer import CompressionType
+from mcap.writer import CompressionType, Writer
 
-from recordings.mcap_io import BusSchemas, RecordingError, RecordingWriter, View, _ChunkBuilder, read_recording, time_ns
+from recordings.mcap_io import BusSchemas, RecordingError, RecordingWriter, View, _Writer, read_recording, time_ns
 from schemas import messages as m
 from schemas.keys import Keys
 from schemas.messages import Command, Diagnostic, FieldSnapshot, Truth, encode
@@ -307,18 +307,15 @@ def test_messages_outside_chunks_are_read_by_the_mcap_reader(tmp_path):
 
 
 @pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.NONE])
-def test_the_packed_chunk_builder_writes_the_bytes_of_mcaps_own(monkeypatch, compression):
-    """RecordingWriter lends mcap's Writer a chunk builder that packs each message record and message index in
-    one struct.pack: the file is byte for byte the one mcap's own builder writes (several chunks, interleaved
-    channels, out-of-order log times, publish times and sequence numbers, a chunk closed early by flush)."""
-    import mcap._chunk_builder
-    import mcap.writer
+def test_the_packed_writer_writes_the_bytes_of_mcaps_own(compression):
+    """RecordingWriter's mcap Writer packs each message record and message index in one struct.pack: the file is
+    byte for byte the one mcap's own Writer writes (several chunks, interleaved channels, out-of-order log times,
+    publish times and sequence numbers, a chunk closed early by flush, metadata and an attachment between)."""
 
-    def write(builder) -> bytes:
+    def write(writer_class) -> bytes:
         buf = io.BytesIO()
         w = RecordingWriter(buf, chunk_size=4096, compression=compression)
-        monkeypatch.setattr(mcap.writer, "ChunkBuilder", builder)
-        w._writer = mcap.writer.Writer(buf, chunk_size=4096, compression=compression)
+        w._writer = writer_class(buf, chunk_size=4096, compression=compression)
         w.start()
         cids = [w.channel(f"/t{c}", "T", b"{}") for c in range(3)]
         for n in range(600):
@@ -326,9 +323,11 @@ def test_the_packed_chunk_builder_writes_the_bytes_of_mcaps_own(monkeypatch, com
                     publish_time_ns=n * 7 + 1)
             if n == 300:
                 w.flush()
+                w.add_metadata("half", {"n": "300"})
+                w.add_attachment("a.txt", "text/plain", b"x" * 100, 5)
         w.finish()
         return buf.getvalue()
 
-    fast, stock = write(_ChunkBuilder), write(mcap._chunk_builder.ChunkBuilder)
+    fast, stock = write(_Writer), write(Writer)
     assert len(SeekingReader(io.BytesIO(fast)).get_summary().chunk_indexes) >= 5
     assert fast == stock
