@@ -71,9 +71,19 @@ class McapObserver:
         layout_path(self.path).write_bytes(data)
         self._layout_done = True
 
-    def handle(self, key: str, kind: type, data: bytes, msg: msgspec.Struct,
-               publish_time_ns: int | None = None) -> None:
-        t = getattr(msg, "t", None)
+    def reads(self, kind: type) -> bool:
+        """Whether `handle` reads the decoded message of `kind`, beyond its time (else `handle_bytes` will do)."""
+        return kind is m.Start or (self.with_views and kind in ViewBuilder.KINDS)
+
+    def handle_bytes(self, key: str, kind: type, data: bytes, t: float | None) -> None:
+        """A message given as its bytes and its time `t` (None: it has none): decoded only if `reads(kind)`."""
+        self.handle(key, kind, data, m.decoder(kind).decode(data) if self.reads(kind) else None, t=t)
+
+    def handle(self, key: str, kind: type, data: bytes, msg: msgspec.Struct | None,
+               publish_time_ns: int | None = None, t: float | None = None) -> None:
+        """A message: its bytes, and decoded (`msg`; None if not `reads(kind)`, its time then given as `t`)."""
+        if msg is not None:
+            t = getattr(msg, "t", None)
         if t is not None:
             self._t_ns = max(self._t_ns, time_ns(t))  # the log time never runs backwards (Stats have no time)
         if kind is m.Start:
@@ -81,7 +91,7 @@ class McapObserver:
             if not self._layout_done:
                 self._layout(msg.members)
         self.writer.add(key, kind, data, self._t_ns, publish_time_ns, schema=lambda: self.schemas.of(key, kind))
-        if self.views is not None:
+        if self.views is not None and msg is not None:
             self._views(self.views.feed(msg))
 
     def handle_raw(self, topic: str, schema_name: str, schema: bytes, data: bytes,
@@ -148,11 +158,12 @@ class Collector:
 class InChildProcess:
     """An observer (the MCAP writer) run in a child process forked from this one, so that writing, compressing
     and the views take the second core while the run goes on: it gets the messages' bytes in batches over a pipe
-    and decodes them itself (the run's own decoded messages are not sent). The file holds what the observer
-    would write in this process: the same messages, metadata and attachments (a test). If the child fails (a disk
-    error), the next batch sent or `finish` raises OSError with its error, once; if this process dies, the child
-    sees the pipe close and finishes the file with what it has. A Ctrl-C never cuts a batch in half nor has it sent
-    twice: it waits while one is sent, so `finish` after it closes the file with everything handed over, once."""
+    with their times, and decodes only what the views read (a team's sensors and neighbour messages, three in
+    four, stay bytes). The file holds what the observer would write in this process: the same messages, metadata
+    and attachments (a test). If the child fails (a disk error), the next batch sent or `finish` raises OSError
+    with its error, once; if this process dies, the child sees the pipe close and finishes the file with what it
+    has. A Ctrl-C never cuts a batch in half nor has it sent twice: it waits while one is sent, so `finish` after
+    it closes the file with everything handed over, once."""
 
     BATCH = 512  # messages per send (a 30-robot step is about 120)
 
@@ -164,7 +175,7 @@ class InChildProcess:
                                  daemon=True)
         self._proc.start()
         child.close()
-        self._batch: list[tuple[str, type, bytes]] = []
+        self._batch: list[tuple[str, type, bytes, float | None]] = []
         self._failed: str | None = None
 
     def _send(self, item: tuple, then: Callable[[], object] | None = None) -> None:
@@ -199,7 +210,7 @@ class InChildProcess:
         self._send(("start", sc, list(members)))
 
     def handle(self, key: str, kind: type, data: bytes, msg: msgspec.Struct) -> None:
-        self._batch.append((key, kind, data))
+        self._batch.append((key, kind, data, getattr(msg, "t", None)))
         if len(self._batch) >= self.BATCH:
             self._send_batch()
 
@@ -265,8 +276,8 @@ def _serve(observer: McapObserver, conn, parents_end) -> None:
                 return
             item = pickle.loads(raw)
             if item[0] == "batch":
-                for key, kind, data in item[1]:
-                    observer.handle(key, kind, data, m.decoder(kind).decode(data))
+                for key, kind, data, t in item[1]:
+                    observer.handle_bytes(key, kind, data, t)
             elif item[0] == "start":
                 observer.start(item[1], item[2])
             elif item[0] == "finish":

@@ -27,7 +27,8 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from typing import Any
+from collections.abc import Callable
+from typing import Any, ClassVar
 
 import msgspec
 import numpy as np
@@ -157,38 +158,43 @@ class ViewBuilder:
         return {c[0] for c in self.channels()}
 
     def feed(self, msg: msgspec.Struct) -> list[View]:
-        """The views `msg` completes (often none)."""
-        out: list[View] = []
-        if isinstance(msg, m.Truth):
-            if not self._tf_sent:
-                out.append(self._tf(msg.t))
-            out += self._on_truth(msg)
-        elif isinstance(msg, m.Command):
-            if isinstance(msg.telemetry, dict):
-                self._telemetry[msg.id] = msg.telemetry
-            if self._pending is not None and msg.step == self._pending.step:
-                self._waiting.discard(msg.id)
-                if not self._waiting:
-                    out += self._emit_pending()
-        elif isinstance(msg, m.FieldSnapshot):
-            t_ns = time_ns(msg.t)
-            out += [self._pb(FIELD_TOPIC, vs.field_grid(t_ns, msg, self.c_max), t_ns), self._tf(msg.t),
-                    self._front(msg)]
-        elif isinstance(msg, m.FlowSnapshot):
-            t_ns = time_ns(msg.t)
-            out += [self._pb(SPEED_TOPIC, vs.speed_grid(t_ns, msg), t_ns),
-                    self._pb(FLOW_TOPIC, vs.flow_scene(t_ns, msg), t_ns)]
-        elif isinstance(msg, m.Start):
-            self._controller = {int(mb.name[6:]): mb.controller for mb in msg.members
-                                if mb.name.startswith("robot-") and mb.name[6:].isdigit()}
-        elif isinstance(msg, m.Topology):
-            out += self._on_topology(msg)
-        elif isinstance(msg, m.Diagnostic):
-            out.append(self._log(msg.t, LEVEL.get(msg.level, 0), msg.source,
-                                 f"{msg.event}: {msg.detail}" if msg.detail else msg.event))
-        elif isinstance(msg, m.Stop):
-            out.append(self._log(msg.t, 2 if msg.ok else 4, "stop", f"run stopped at step {msg.step}: {msg.reason}"))
-        return out
+        """The views `msg` completes (often none). Only messages of `KINDS` have any."""
+        on = self._on.get(type(msg))
+        return [] if on is None else on(self, msg)
+
+    def _on_truth_msg(self, msg: m.Truth) -> list[View]:
+        out: list[View] = [] if self._tf_sent else [self._tf(msg.t)]
+        return out + self._on_truth(msg)
+
+    def _on_command(self, msg: m.Command) -> list[View]:
+        if isinstance(msg.telemetry, dict):
+            self._telemetry[msg.id] = msg.telemetry
+        if self._pending is not None and msg.step == self._pending.step:
+            self._waiting.discard(msg.id)
+            if not self._waiting:
+                return self._emit_pending()
+        return []
+
+    def _on_field(self, msg: m.FieldSnapshot) -> list[View]:
+        t_ns = time_ns(msg.t)
+        return [self._pb(FIELD_TOPIC, vs.field_grid(t_ns, msg, self.c_max), t_ns), self._tf(msg.t), self._front(msg)]
+
+    def _on_flow(self, msg: m.FlowSnapshot) -> list[View]:
+        t_ns = time_ns(msg.t)
+        return [self._pb(SPEED_TOPIC, vs.speed_grid(t_ns, msg), t_ns),
+                self._pb(FLOW_TOPIC, vs.flow_scene(t_ns, msg), t_ns)]
+
+    def _on_start(self, msg: m.Start) -> list[View]:
+        self._controller = {int(mb.name[6:]): mb.controller for mb in msg.members
+                            if mb.name.startswith("robot-") and mb.name[6:].isdigit()}
+        return []
+
+    def _on_diagnostic(self, msg: m.Diagnostic) -> list[View]:
+        return [self._log(msg.t, LEVEL.get(msg.level, 0), msg.source,
+                          f"{msg.event}: {msg.detail}" if msg.detail else msg.event)]
+
+    def _on_stop(self, msg: m.Stop) -> list[View]:
+        return [self._log(msg.t, 2 if msg.ok else 4, "stop", f"run stopped at step {msg.step}: {msg.reason}")]
 
     def finish(self) -> list[View]:
         """At the end of the run: the scene still waiting, and the last step's if it was not shown."""
@@ -285,6 +291,11 @@ class ViewBuilder:
     def _tf(self, t: float) -> View:
         self._tf_sent = True
         return self._pb(TF_TOPIC, vs.frame_transform(time_ns(t)), time_ns(t))
+
+    _on: ClassVar[dict[type, Callable[[ViewBuilder, Any], list[View]]]] = {
+        m.Truth: _on_truth_msg, m.Command: _on_command, m.FieldSnapshot: _on_field, m.FlowSnapshot: _on_flow,
+        m.Start: _on_start, m.Topology: _on_topology, m.Diagnostic: _on_diagnostic, m.Stop: _on_stop}
+    KINDS: ClassVar[frozenset[type]] = frozenset(_on)  # the message types the views read (the others have none)
 
 
 __all__ = ["FIELD_TOPIC", "FLOW_TOPIC", "FRAME", "FRONT_TOPIC", "LOG_SCHEMA", "LOG_TOPIC", "ROBOTS_TOPIC",

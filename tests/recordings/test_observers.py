@@ -37,10 +37,10 @@ def test_the_child_writes_the_same_recording(tmp_path):
 
 
 class _FailsAfter(McapObserver):
-    def handle(self, key, kind, data, msg, publish_time_ns=None):
+    def handle(self, key, kind, data, msg, publish_time_ns=None, t=None):
         if kind.__name__ == "Command" and key.endswith("cmd/3"):
             raise OSError(28, "No space left on device")
-        super().handle(key, kind, data, msg, publish_time_ns)
+        super().handle(key, kind, data, msg, publish_time_ns, t)
 
 
 def test_a_failing_child_is_an_error_in_the_run_and_what_it_wrote_stays(tmp_path):
