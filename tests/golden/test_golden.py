@@ -8,7 +8,13 @@ History of the hashes (the scenario uses a uniform flow, so the flow solver cann
   numpy's 2-vector dot products go through OpenBLAS, which fuses multiply-adds, so the last bit of some
   products changed. Against the 4e61374 run the positions differ by at most 1.8e-15 m (working method),
   9.5e-11 m ((18) and (19c) as printed, which amplify rounding) and 3.6e-15 m (noise), and
-  `test_trajectory_is_the_first_plans` keeps that check.
+  `test_trajectory_is_the_first_plans` keeps that check;
+- regenerated when the sensors moved to compiled loops (speed: `services.environment.kernels.sample` and
+  `spline_coefficients`): the spline's 4 x 4 sums are grouped differently from numpy's matrix products and the
+  coefficients come from a Thomas solve instead of scipy's recursive filter, so the last bits of the readings
+  changed. With the numpy sampler (`FieldSampler(..., backend="numpy")`) the previous hashes come back exactly;
+  against it the positions differ by at most 7.1e-15 m (working method), 5.8e-10 m (as printed) and 1.2e-14 m
+  (noise), and the first plan's trajectory is within 5.3e-15 m.
 A change that alters the physics or the laws regenerates them (`python -m tests.golden.test_golden`) and says
 why, here and in its commit message.
 """
@@ -27,11 +33,11 @@ from services.coordinator.sim import simulate
 SCENARIO = Path(__file__).with_name("uniform-team.toml")
 # (name, --set overrides, sha256 of the decoded /truth)
 GOLDEN = [
-    ("working method", {}, "26d7a579384c5a7576757587cd17f8f194921692c27dcae72dcd1810fa78dd4e"),
+    ("working method", {}, "31873fa183fbbaca0f2d0e7266ec8f1f4ff1ad38ea53b3d89b59875b44855454"),
     ("(18) and (19c) as printed", {"robots.control.follower": "printed", "robots.control.boundary": "printed"},
-     "1371d956f20eb3ac432d0a55c721fdb88eb45553ba555be1be5b316b715c99fc"),
+     "00e779e2c983b2c60462aca2a763f054eac39de71441ff7b5aca2dc77687bce9"),
     ("sensor noise, seed 3", {"robots.noise.c": 0.002, "robots.noise.grad_c": 0.002, "seed": 3},
-     "d0baf9bdff792e4350bdd98accb8ea0d8f80d5575a57c728dbe01d59ec15627e"),
+     "3494a0d6bc2b912d607aeb00863060d914c8e5701477e2e72d8781290ef22777"),
 ]
 # The 8 robots' positions at steps 250 and 499 of the working method's run at 4e61374 (its /truth, repr'd).
 FIRST_PLAN = {
@@ -74,7 +80,8 @@ def test_decoded_truth_is_the_golden_one(name, settings, digest):
 
 
 def test_trajectory_is_the_first_plans():
-    """Within 1e-13 m of 4e61374's run (measured 1.8e-15 m: the rounding of a fused multiply-add)."""
+    """Within 1e-13 m of 4e61374's run (measured 5.3e-15 m: the rounding of fused multiply-adds and of the
+    compiled sensors' sums)."""
     truths = golden_run({})
     for step, want in FIRST_PLAN.items():
         got = [(p.x, p.y) for p in truths[step].x]
