@@ -11,6 +11,9 @@ No sources, so that the equation is the same on both sides.
   velocity as constant fields, zero-flux boundaries), the tick split into the equal steps its diffusive limit
   ``h^2 / (4 k)`` needs (with the same safety factor as ours).
 
+The sensors' share of a step is timed too, both backends: the spline coefficients of a new field and the
+readings of a 30-robot team (`services.environment.sensors.FieldSampler`).
+
 Numba compilation (ours: the kernels' import, compiled or loaded from numba's cache; py-pde: its stepper) is done
 before timing and printed; `--cold` also compiles our kernels in a fresh process with an empty cache.
 Each repeat times `--ticks` ticks of each solver in turn; the table gives the medians over `--repeats`.
@@ -32,7 +35,10 @@ import numpy as np
 
 from schemas.scenario import Plume
 from services.environment.grid import FaceVelocity, Grid
+from services.environment.sensors import FieldSampler
 from services.environment.transport import CFL, Transport
+
+SENSOR_ROBOTS = 30  # the team whose readings are timed
 
 
 def from_stream_function(grid: Grid, psi: np.ndarray) -> FaceVelocity:
@@ -128,6 +134,22 @@ class _PyPDE:
         return self.state.data.T
 
 
+def _sensors_ms(grid: Grid, c: np.ndarray, vel: FaceVelocity, ticks: int, repeats: int,
+                robots: int = SENSOR_ROBOTS) -> dict[str, float]:
+    """The sensors' share of a step, both backends: the spline coefficients of a new field, and the readings of
+    a team of `robots` on a circle (ms, medians)."""
+    ang = np.linspace(0.0, 2.0 * np.pi, robots, endpoint=False)
+    points = np.column_stack([10.0 + 3.0 * np.cos(ang), 5.0 + 3.0 * np.sin(ang)])
+    out = {}
+    for backend in ("numba", "numpy"):
+        sampler = FieldSampler(grid, c, vel, backend=backend)
+        out[f"spline_{backend}_ms"] = float(np.median(
+            _median_ms(lambda b=backend: FieldSampler(grid, c, vel, backend=b), ticks, repeats)))
+        out[f"readings_{backend}_ms"] = float(np.median(_median_ms(lambda s=sampler: s.sample(points), ticks,
+                                                                   repeats)))
+    return out
+
+
 def run(*, nx: int = 200, ny: int = 100, dt: float = 0.01, k: float = 0.5, speed: float = 1.0,
         ticks: int = 20, repeats: int = 7, agree_time: float = 1.0) -> dict:
     """Time the three solvers; returns the figures `main` prints. Needs py-pde (ImportError otherwise)."""
@@ -156,7 +178,8 @@ def run(*, nx: int = 200, ny: int = 100, dt: float = 0.01, k: float = 0.5, speed
     for _ in range(repeats):
         for name, solver in solvers.items():
             ms[name] += _median_ms(solver.tick, ticks, 1)
-    return {"grid": (nx, ny), "dt": dt, "k": k, "speed": speed, "ticks": ticks, "repeats": repeats,
+    sensors = _sensors_ms(grid, ours.c, vel, ticks, repeats)
+    return {"grid": (nx, ny), "dt": dt, "k": k, "speed": speed, "ticks": ticks, "repeats": repeats, **sensors,
             **{f"{name}_ms": float(np.median(v)) for name, v in ms.items()},
             "ours_plan": (ours.n, ours.s), "pypde_steps": ref.n, "compile_s": compile_s,
             "numba_s": numba_s, "numba_source": _kernel_source(), "identical": bool(np.array_equal(ours.c, numpy.c)),
@@ -204,6 +227,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"after {r['agree_time']:g} s from the same start: numba and numpy fields "
           f"{'bit-identical' if r['identical'] else 'DIFFERENT'}; relative L2 difference to py-pde "
           f"{r['rel_l2_difference']:.2e}")
+    print(f"sensors of a new field: spline coefficients {r['spline_numba_ms']:.3f} ms (numba), "
+          f"{r['spline_numpy_ms']:.3f} ms (numpy: scipy's spline_filter); readings of {SENSOR_ROBOTS} robots "
+          f"{r['readings_numba_ms'] * 1e3:.1f} us (numba), {r['readings_numpy_ms'] * 1e3:.1f} us (numpy)")
     if a.cold:
         wall, cpu = cold_compile_s()
         print(f"cold start: compiling our kernels with an empty numba cache took {wall:.2f} s ({cpu:.2f} s CPU)")
