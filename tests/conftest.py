@@ -1,4 +1,5 @@
-"""Shared fixtures: a seeded rng, a warm flow cache per test session, and finding a run's processes."""
+"""Shared fixtures: a seeded rng, a warm flow cache per test session, Ctrl-C as a terminal gives it, and finding a
+run's processes."""
 
 from __future__ import annotations
 
@@ -22,6 +23,15 @@ def _flow_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
     """One flow cache for the whole session (CI starts cold; a user's ~/.cache is never touched)."""
     if "PLUME_CACHE_DIR" not in os.environ:
         os.environ["PLUME_CACHE_DIR"] = str(tmp_path_factory.mktemp("plume-cache"))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _ctrl_c_as_in_a_terminal() -> None:
+    """The Ctrl-C tests send SIGINT to the processes they start: started from a shell script's background job,
+    pytest inherits SIGINT ignored, and so would every process it starts (an ignored signal stays ignored across
+    exec; a handler does not). Python's own handler here gives the children the default disposition back."""
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def processes_started_by(parent_pid: int) -> list[int]:
