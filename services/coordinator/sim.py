@@ -37,7 +37,7 @@ from services.cli import Parser, add_scenario_args, default_out, guarded, scenar
 from services.environment.world import World
 from services.errors import EXIT_FAILED, UsageError
 
-SWITCH_INTERVAL_S = 5e-5
+SWITCH_INTERVAL_S = 5e-5  # the GIL's switch interval during a run (CPython's default is 5 ms): see `simulate`
 
 
 class Observer(Protocol):
@@ -148,8 +148,8 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
     field_thread = ThreadPoolExecutor(1, thread_name_prefix="plume-field")
     advancing: Future | None = None
     # between its kernels the field thread takes the GIL for microseconds, a dozen times a step: at CPython's
-    # 5 ms switch interval each time it waits for the robots' Python to give the GIL up, and the step ran no
-    # faster than without the thread (5.3 s against 5.1 s; 3.8 s at 50 us)
+    # 5 ms switch interval it waits each time for the robots' Python to give the GIL up, and the loop ran no
+    # faster than with the field advanced in line; at 50 us it overlaps the robots as meant
     interval = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
