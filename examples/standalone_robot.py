@@ -23,6 +23,8 @@ import zenoh
 
 PROTOCOL = 2
 LOST = "the coordinator is gone"
+STOP_GRACE = 1.0  # s: after the coordinator's token goes, how long its Stop may still take (they come on two
+#                   subscribers, and zenoh does not keep a token's removal behind the data put before it)
 JOIN_WAIT = 300.0  # s: how long to ask clock/join before giving up (plume-up --agents external waits 300 s)
 K_C = 5.0  # 1/s: how fast (c - c0) decays along the robot's path
 V_PATROL = 0.5  # m/s along the front (A grad c direction)
@@ -155,15 +157,18 @@ class Robot:
         chains = {0: (0, list(range(1, sc["robots"]["count"] + 1)))}  # epoch -> (first step, ids)
         sensors: dict[int, dict] = {}  # step -> Sensors waiting to be computed
         inbox: dict[tuple[int, int], dict] = {}  # (step, sender) -> NeighbourMsg
-        nxt, code, why = 0, None, ""
+        nxt, code, why, gone_at = 0, None, "", None
         while code is None:
+            if gone_at is not None and time.monotonic() - gone_at > STOP_GRACE:
+                code, why = 3, LOST
+                break
             try:
-                key, raw, sample_kind = self.inq.get(timeout=1.0)
+                key, raw, sample_kind = self.inq.get(timeout=1.0 if gone_at is None else 0.05)
             except queue.Empty:
                 continue
             if key == self.key("alive/coordinator"):
-                if sample_kind == zenoh.SampleKind.DELETE:
-                    code, why = 3, LOST
+                if sample_kind == zenoh.SampleKind.DELETE and gone_at is None:
+                    gone_at = time.monotonic()  # its Stop may still be on the way
                 continue
             self.received[key] = self.received.get(key, 0) + 1
             if (kind := self.kind_of(key)) is None:
