@@ -24,7 +24,7 @@ import zenoh
 PROTOCOL = 2
 LOST = "the coordinator is gone"
 STOP_GRACE = 1.0  # s: after the coordinator's token goes, how long its Stop may still take (they come on two
-#                   subscribers, and zenoh does not keep a token's removal behind the data put before it)
+#                   subscribers, and the Stop has been seen to arrive after the token's removal)
 JOIN_WAIT = 300.0  # s: how long to ask clock/join before giving up (plume-up --agents external waits 300 s)
 K_C = 5.0  # 1/s: how fast (c - c0) decays along the robot's path
 V_PATROL = 0.5  # m/s along the front (A grad c direction)
