@@ -1,4 +1,5 @@
-"""Numba kernels of the transport step (1), bit-identical to the numpy reference in `transport`.
+"""Numba kernels of the transport step (1), bit-identical to the numpy reference in `transport`, and of the
+sensors (`sensors.FieldSampler`), equal to their numpy reference to rounding (see the end of this file).
 
 The same finite-volume scheme as `transport._Fluxes` and `Transport.step`, for a cell-centred field c (ny, nx)
 and the face-normal velocity parts divided by the cell size, ``up = max(u, 0) / h`` and ``um = min(u, 0) / h``:
@@ -232,16 +233,16 @@ def spline_coefficients(c, mx, cpx, my, cpy, coef):
         out, above, f = coef[j + 2], coef[j + 3], cpy[j]
         for i in range(2, nx + 2):
             out[i] -= f * above[i]
-    for i in range(2, nx + 2):                      # even ghosts: rows 1, 0 mirror rows 2, 3; the last two too
+    for i in range(2, nx + 2):  # even ghosts, the near ones first (with one cell the far ones mirror them)
         coef[1, i] = coef[2, i]
-        coef[0, i] = coef[3, i]
         coef[ny + 2, i] = coef[ny + 1, i]
+        coef[0, i] = coef[3, i]
         coef[ny + 3, i] = coef[ny, i]
     for j in range(ny + 4):
         r = coef[j]
         r[1] = r[2]
-        r[0] = r[3]
         r[nx + 2] = r[nx + 1]
+        r[0] = r[3]
         r[nx + 3] = r[nx]
 
 

@@ -16,9 +16,9 @@ The velocity is bilinear in the staggered face values: u on its (xf, yc) grid, v
 clamped to its own node hull (constant in the half cell between the outermost u row, or v column, and the wall).
 
 Backends, as the transport's: ``backend="numba"`` (the default) finds the coefficients and reads all points in
-compiled loops (`services.environment.kernels`: 8 us for a team of 30 instead of 85, 0.1 ms per field instead
-of 0.6, and without holding the GIL, so plume-sim's field thread does not stall the robots); ``backend="numpy"``
-runs scipy and the array code below, the reference the tests compare it with (equal to rounding).
+compiled loops (`services.environment.kernels`, without holding the GIL, so plume-sim's field thread does not
+stall the robots; `plume-bench field` times both); ``backend="numpy"`` runs scipy and the array code below, the
+reference the tests compare it with (equal to rounding).
 
 Remark 5: `add_noise` adds independent Gaussian noise of a chosen standard deviation to each reading.
 """
@@ -103,11 +103,12 @@ class FieldSampler:
             from scipy import ndimage  # noqa: PLC0415
 
             ndimage.spline_filter(np.asarray(c, dtype=float), order=3, mode="reflect", output=coef[2:-2, 2:-2])
-            # the coefficients of an evenly extended field are evenly extended too: two ghost rows/columns a side
-            coef[:2, 2:-2] = coef[3:1:-1, 2:-2]
-            coef[-2:, 2:-2] = coef[-3:-5:-1, 2:-2]
-            coef[:, :2] = coef[:, 3:1:-1]
-            coef[:, -2:] = coef[:, -3:-5:-1]
+            # the coefficients of an evenly extended field are evenly extended too: two ghost rows/columns a
+            # side, the near ones first (with one cell the far ones mirror them)
+            coef[1, 2:-2], coef[-2, 2:-2] = coef[2, 2:-2], coef[-3, 2:-2]
+            coef[0, 2:-2], coef[-1, 2:-2] = coef[3, 2:-2], coef[-4, 2:-2]
+            coef[:, 1], coef[:, -2] = coef[:, 2], coef[:, -3]
+            coef[:, 0], coef[:, -1] = coef[:, 3], coef[:, -4]
         self._coef = coef.ravel()
         self._stride = grid.nx + 4
         self._nodes = np.arange(4)[:, None] * self._stride + np.arange(4)    # (4, 4) flat offsets [y, x]
@@ -153,10 +154,13 @@ class FieldSampler:
 
     def sample(self, points: np.ndarray) -> Sample:
         """All readings of Assumption 1 at `points` (N, 2)."""
+        p = _as_points(points)
+        if not np.isfinite(p).all():  # the compiled loop indexes by position: a NaN would read anywhere
+            raise ValueError(f"points must be finite, got {p[~np.isfinite(p).all(axis=1)][:3].tolist()}")
         if self._kernel is None:
-            return self._sample_numpy(points)
-        out = np.zeros((len(_as_points(points)), 8))
-        out[:, :2] = _as_points(points)
+            return self._sample_numpy(p)
+        out = np.zeros((len(p), 8))
+        out[:, :2] = p
         self._kernel(self._coef, self._stride, _BASIS, self._lo, self._hi, self._inv_h, self._uv, self._uv_offset,
                      self._uv_stride, self._uv_shift, self._uv_hull, self._uv_last, out)
         return Sample(c=out[:, 0], grad_c=out[:, 1:3], laplacian_c=out[:, 3], v=out[:, 4:6])

@@ -135,6 +135,9 @@ def test_uniform_velocity_and_shapes():
     assert np.allclose(s.v, [[0.5, 0.2]])
     with pytest.raises(ValueError, match="points"):
         sampler.sample(np.zeros((3, 3)))
+    for backend in ("numba", "numpy"):  # the compiled loop would index anywhere with a NaN
+        with pytest.raises(ValueError, match="finite"):
+            FieldSampler(grid, np.ones((grid.ny, grid.nx)), FaceVelocity.zero(grid), backend).sample([[np.nan, 1.0]])
     with pytest.raises(ValueError, match="shape"):
         FieldSampler(grid, np.ones((3, 3)), FaceVelocity.zero(grid))
 
@@ -192,13 +195,18 @@ def test_compiled_sampler_equals_the_numpy_reference(rng, nx, ny):
 @pytest.mark.parametrize("nx, ny", [(37, 5), (6, 2), (3, 1)])
 def test_compiled_spline_interpolates_on_small_grids(rng, nx, ny):
     """The defining property of the coefficients: the spline equals the field at every cell centre. The
-    tridiagonal solves hold it to rounding on any grid (scipy's filter is off by 6e-7 at 5 cells, 4e-4 at 2)."""
+    tridiagonal solves hold it to rounding on any grid (scipy's filter is off by 6e-7 at 5 cells, 4e-4 at 2), and
+    the ghost coefficients extend it evenly (a grid one cell high once read a ghost before it was set)."""
     grid = Grid(0.0, 20.0, 0.0, 10.0, nx, ny)
     c = rng.random((ny, nx))
     X, Y = grid.centers()
     sampler = FieldSampler(grid, c, FaceVelocity.zero(grid), backend="numba")
     got = sampler.sample(np.column_stack([X.ravel(), Y.ravel()]))
     assert np.abs(got.c - c.ravel()).max() < 1e-14
+    # between the centres and out to the walls too (the ghost coefficients): a constant field is read exactly
+    flat = FieldSampler(grid, np.full((ny, nx), 0.7), FaceVelocity.zero(grid), backend="numba")
+    pts = np.column_stack([rng.uniform(0.0, 20.0, 500), rng.uniform(0.0, 10.0, 500)])
+    assert np.abs(flat.sample(pts).c - 0.7).max() < 1e-14
 
 
 def test_compiled_coefficients_read_nothing_but_the_field(rng):
