@@ -85,6 +85,8 @@ _k1 = steady.laplacian_1d
 
 
 def _factor(a: scipy.sparse.spmatrix):  # -> scipy's SuperLU, which has no public type
+    import scipy.sparse.linalg  # noqa: PLC0415 (loaded when a flow is stepped; scipy < 1.16 does not load it lazily)
+
     return scipy.sparse.linalg.splu(scipy.sparse.csc_matrix(a), permc_spec="MMD_AT_PLUS_A")
 
 

@@ -138,6 +138,8 @@ def laplacian_1d(n: int, h: float, end: float) -> scipy.sparse.csr_matrix:
 
 def _factor(a: scipy.sparse.spmatrix):  # -> scipy's SuperLU, which has no public type
     """LU of a structurally symmetric, diagonally strong matrix: symmetric ordering, diagonal pivots."""
+    import scipy.sparse.linalg  # noqa: PLC0415 (loaded when a flow is solved; scipy < 1.16 does not load it lazily)
+
     return scipy.sparse.linalg.splu(scipy.sparse.csc_matrix(a), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                 options={"SymmetricMode": True})
 
@@ -245,6 +247,8 @@ class SteadySystem:
     def jacobian_operator(self, psi: np.ndarray) -> scipy.sparse.linalg.LinearOperator:
         x = self.c @ psi
         n = psi.size
+        import scipy.sparse.linalg  # noqa: PLC0415 (as in `_factor`)
+
         return scipy.sparse.linalg.LinearOperator((n, n),
                                                   lambda d: self.ct @ self.momentum_jvp(x, self.c @ np.ravel(d)))
 
@@ -336,6 +340,8 @@ def _gmres(op: scipy.sparse.linalg.LinearOperator, r: np.ndarray, lu) -> tuple[n
     near op: the accuracy of the Newton step itself.
     """
     its: list[float] = []
+    import scipy.sparse.linalg  # noqa: PLC0415 (as in `_factor`)
+
     pre = scipy.sparse.linalg.LinearOperator(op.shape, lambda w: lu.solve(op @ w))
     d, info = scipy.sparse.linalg.gmres(pre, lu.solve(r), rtol=GMRES_RTOL, atol=0.0, restart=GMRES_MAX, maxiter=1,
                     callback=its.append, callback_type="pr_norm")
