@@ -181,8 +181,10 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
                                                              level="error", event="controller failed",
                                                              detail=reason))
     finally:
-        field_thread.shutdown(wait=True)
-        sys.setswitchinterval(interval)
+        try:
+            field_thread.shutdown(wait=True)
+        finally:
+            sys.setswitchinterval(interval)
     put(keys("stop"), m.Stop, m.Stop(step=k, t=world.step_time(k), reason=reason, ok=ok))
     for o in watchers:
         o.finish(reason, ok)
