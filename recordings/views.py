@@ -162,10 +162,6 @@ class ViewBuilder:
         on = self._on.get(type(msg))
         return [] if on is None else on(self, msg)
 
-    def _on_truth_msg(self, msg: m.Truth) -> list[View]:
-        out: list[View] = [] if self._tf_sent else [self._tf(msg.t)]
-        return out + self._on_truth(msg)
-
     def _on_command(self, msg: m.Command) -> list[View]:
         if isinstance(msg.telemetry, dict):
             self._telemetry[msg.id] = msg.telemetry
@@ -218,7 +214,7 @@ class ViewBuilder:
         return View(LOG_TOPIC, "foxglove.Log", LOG_SCHEMA_BYTES, msgspec.json.encode(body), t_ns)
 
     def _on_truth(self, tr: m.Truth) -> list[View]:
-        out = self._emit_pending()
+        out = ([] if self._tf_sent else [self._tf(tr.t)]) + self._emit_pending()
         self._last, self.c0 = tr, tr.c0
         for i, p in zip(tr.ids, tr.x, strict=True):
             path = self._path.setdefault(i, deque(maxlen=self.trail_steps + 1))
@@ -293,7 +289,7 @@ class ViewBuilder:
         return self._pb(TF_TOPIC, vs.frame_transform(time_ns(t)), time_ns(t))
 
     _on: ClassVar[dict[type, Callable[[ViewBuilder, Any], list[View]]]] = {
-        m.Truth: _on_truth_msg, m.Command: _on_command, m.FieldSnapshot: _on_field, m.FlowSnapshot: _on_flow,
+        m.Truth: _on_truth, m.Command: _on_command, m.FieldSnapshot: _on_field, m.FlowSnapshot: _on_flow,
         m.Start: _on_start, m.Topology: _on_topology, m.Diagnostic: _on_diagnostic, m.Stop: _on_stop}
     KINDS: ClassVar[frozenset[type]] = frozenset(_on)  # the message types the views read (the others have none)
 
