@@ -95,7 +95,7 @@ def test_ctrl_c_in_plume_sim_finishes_the_recording(tmp_path):
 
 
 def test_a_ctrl_c_during_a_send_neither_cuts_nor_repeats_the_batch(tmp_path):
-    """SIGINT arrives while a batch goes to the child: it waits until the frame is sent and the batch cleared, so
+    """SIGINT arrives when a batch has gone to the child and is not yet cleared: it waits until it is cleared, so
     the `finish` after it sends nothing twice (each Truth once) and the file is complete."""
     from services.coordinator.sim import simulate
 
@@ -104,10 +104,10 @@ def test_a_ctrl_c_during_a_send_neither_cuts_nor_repeats_the_batch(tmp_path):
     send, fired = w._conn.send_bytes, []
 
     def interrupted_send(data):
-        if not fired and len(data) > 10_000:  # the first big batch: Ctrl-C in the middle of sending it
+        send(data)
+        if not fired and len(data) > 10_000:  # the first big batch, sent and not yet cleared: Ctrl-C now
             fired.append(True)
             os.kill(os.getpid(), signal.SIGINT)
-        send(data)
 
     w._conn.send_bytes = interrupted_send
     with pytest.raises(KeyboardInterrupt):
