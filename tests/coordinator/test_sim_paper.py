@@ -37,10 +37,10 @@ def multi():
 def test_single_robot_tracks_the_front_within_2_percent(single):
     sc, a = single
     c0 = sc.robots.control.c0
-    window = a.t >= 5.0
+    window = a.t >= 4.0  # the window of plume-analyze's headline and the README's Fig. 5 row
     rms = np.sqrt(np.mean((a.tracking[window] / c0) ** 2))
-    assert rms <= 0.02, f"RMS front error over [5, 12] s is {100 * rms:.2f} % of c0"
-    assert rms <= 8e-4, f"regression: measured 0.039 % of c0, now {100 * rms:.3f} %"
+    assert rms <= 0.02, f"RMS front error over [4, 12] s is {100 * rms:.2f} % of c0"
+    assert rms <= 8e-4, f"regression: measured 0.042 % of c0, now {100 * rms:.3f} %"
 
 
 def test_single_robot_goes_all_the_way_around_the_front(single):
