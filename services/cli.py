@@ -63,15 +63,20 @@ def positive_int(s: str) -> int:
     return v
 
 
-def robot_counts(s: str) -> list[int]:
-    """'10,30,100' -> [10, 30, 100] (`--robots` of plume-bench and plume-sweep)."""
+def int_list(s: str, what: str = "integers", least: int | None = None) -> list[int]:
+    """'10,30,100' -> [10, 30, 100]; an argparse type (one line for anything else, or a value below `least`)."""
     try:
         out = [int(x) for x in s.split(",") if x]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{s!r} is not a comma-separated list of robot counts") from None
-    if not out or min(out) < 1:
-        raise argparse.ArgumentTypeError(f"{s!r}: robot counts must be at least 1")
+        raise argparse.ArgumentTypeError(f"{s!r} is not a comma-separated list of {what}") from None
+    if not out or (least is not None and min(out) < least):
+        raise argparse.ArgumentTypeError(f"{s!r}: {what} must be at least {least}" if out else f"no {what} in {s!r}")
     return out
+
+
+def robot_counts(s: str) -> list[int]:
+    """`--robots` of plume-bench and plume-sweep: '10,30,100' -> [10, 30, 100], each at least 1."""
+    return int_list(s, "robot counts", least=1)
 
 
 def positive_float(s: str) -> float:

@@ -13,6 +13,7 @@ paper-multi (README, "The paper's equations, and where the default differs").
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import os
 import sys
@@ -23,7 +24,7 @@ from multiprocessing import get_context
 from pathlib import Path
 
 from schemas import scenario as scn
-from services.cli import Parser, guarded, positive_int, robot_counts
+from services.cli import Parser, guarded, int_list, positive_int, robot_counts
 from services.errors import UsageError
 
 COLUMNS = ("tracking_rms_pct", "formation_pct", "boundary_gap_m", "coverage_pct")
@@ -184,13 +185,6 @@ def _values(text: str) -> tuple[str, list[object]]:
     return field_, [scn.parse_setting(f"{field_}={v}")[1] for v in vals.split(",")]
 
 
-def _ints(text: str) -> list[int]:
-    try:
-        return [int(x) for x in text.split(",") if x]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers") from None
-
-
 def main(argv: list[str] | None = None) -> int:
     p = Parser(prog="plume-sweep", description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", "-s", default="paper-multi", metavar="NAME|FILE")
@@ -201,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="settings",
                    help="one value for every run (repeatable)")
     p.add_argument("--robots", type=robot_counts, default=None, metavar="N1,N2,...", help="robot counts")
-    p.add_argument("--seeds", type=_ints, default=None, metavar="S1,S2,...", help="seeds (noise, Remark 5)")
+    p.add_argument("--seeds", type=functools.partial(int_list, what="seeds", least=0), default=None,
+                   metavar="S1,S2,...", help="seeds (noise, Remark 5)")
     p.add_argument("--controller", default=None, metavar="NAME", help="what every robot runs")
     p.add_argument("--jobs", "-j", type=positive_int, default=os.cpu_count() or 1, help="parallel runs")
     p.add_argument("--csv", type=Path, default=None, metavar="FILE")
