@@ -217,10 +217,9 @@ def main(argv: list[str] | None = None) -> int:
 def _router(endpoint: str, inserts: tuple[tuple[str, str], ...]):
     """The embedded router. A link to a host that vanished (a cut cable) makes zenoh's close time out after about
     10 s: the run is over by then, so say so and go on to the summary rather than lose it."""
-    from services.bus import init_logging, open_router  # noqa: PLC0415
+    from services.bus import open_router  # noqa: PLC0415
 
-    init_logging()
-    node = open_router([endpoint], inserts)
+    node = open_router([endpoint], inserts)  # its Node initialises zenoh's logging (RUST_LOG)
     try:
         yield node
     finally:
