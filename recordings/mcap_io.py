@@ -64,21 +64,24 @@ class _Writer(Writer):
         stats = self._Writer__statistics
         if stats.message_count == 0 or log_time < stats.message_start_time:
             stats.message_start_time = log_time
-        stats.message_end_time = max(stats.message_end_time, log_time)
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
         stats.channel_message_counts[channel_id] += 1
         stats.message_count += 1
         if cb.num_messages == 0 or log_time < cb.message_start_time:
             cb.message_start_time = log_time
-        cb.message_end_time = max(cb.message_end_time, log_time)
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
         index = cb.message_indices.get(channel_id)
         if index is None:
             index = cb.message_indices[channel_id] = _MessageIndex(channel_id=channel_id, records=[])
-        w = cb.record_writer
-        index.records.append((log_time, w.count))
+        buf = cb.record_writer._buffer  # the chunk's BytesIO (`RecordBuilder.write` is a call around its write)
+        offset = buf.tell()
+        index.records.append((log_time, offset))
         cb.num_messages += 1
-        w.write(self._HEAD.pack(0x05, self._BASE + len(data), channel_id, sequence, log_time, publish_time))
-        w.write(data)
-        if w.count > self._Writer__chunk_size:
+        buf.write(self._HEAD.pack(0x05, self._BASE + len(data), channel_id, sequence, log_time, publish_time))
+        buf.write(data)
+        if offset + self._HEAD.size + len(data) > self._Writer__chunk_size:
             self._Writer__finalize_chunk()
 
 

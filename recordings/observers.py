@@ -47,6 +47,7 @@ class McapObserver:
         self.views: ViewBuilder | None = None
         self.on_view: Callable[[View], None] | None = None  # the live server: it gets the file's views
         self._t_ns = 0
+        self._t: float | None = None  # the time _t_ns was last moved to (a step's hundred messages share one)
 
     def start(self, sc: Scenario, members: Sequence[m.Member] = ()) -> None:
         """Metadata, the scenario as an attachment, and the layout: now if the members are known (in-process),
@@ -84,7 +85,8 @@ class McapObserver:
         """A message: its bytes, and decoded (`msg`; None if not `reads(kind)`, its time then given as `t`)."""
         if msg is not None:
             t = getattr(msg, "t", None)
-        if t is not None:
+        if t is not None and t != self._t:
+            self._t = t
             self._t_ns = max(self._t_ns, time_ns(t))  # the log time never runs backwards (Stats have no time)
         if kind is m.Start:
             self.schemas.start(msg)

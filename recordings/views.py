@@ -251,8 +251,11 @@ class ViewBuilder:
     def _trail(self, rid: int, step: int) -> list[tuple[float, float]]:
         """Robot `rid`'s path up to `step`: a point every `trail_every` steps back from `step` over the last
         `trail_steps`, and the oldest point of that window (where the robot started, early in a run)."""
-        path = [p for p in self._path.get(rid, ()) if step - self.trail_steps <= p[0] <= step]
-        return [(x, y) for n, (s, x, y) in enumerate(path) if n == 0 or (step - s) % self.trail_every == 0]
+        lo, every, out = step - self.trail_steps, self.trail_every, []
+        for s, x, y in self._path.get(rid, ()):
+            if lo <= s <= step and (not out or (step - s) % every == 0):
+                out.append((x, y))
+        return out
 
     def _robots(self, tr: m.Truth) -> View:
         """Fig. 1/6 of the paper: one entity per robot, the chain, the deletion of robots that left."""

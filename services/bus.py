@@ -282,6 +282,25 @@ class Node:
             self.counts.received[key] += 1
             return key, s.payload.to_bytes()
 
+    def poll(self) -> tuple[str, bytes] | None:
+        """What `recv` would hand out now, without waiting or arming a timeout: the next sample or event that is
+        in already, None when there is none. For a process that takes all that has come in one wake-up."""
+        if self._inbox is None:
+            raise RuntimeError("Node.poll before Node.listen")
+        while True:
+            if self._quiet is not None and (q := self._quiet.try_recv()) is not None:
+                key = str(q.key_expr)
+                self.counts.received[key] += 1
+                return key, q.payload.to_bytes()
+            s, self._held = self._held or self._inbox.try_recv(), None
+            if s is None:
+                return self._events.popleft() if self._events else None
+            key = str(s.key_expr)
+            if key == self._wake_key:  # a timeout's wake-up: `recv` arms its own again
+                continue
+            self.counts.received[key] += 1
+            return key, s.payload.to_bytes()
+
     def subscribe(self, key: str) -> None:
         """Rare traffic outside the inbox (a Stop, a Topology): each sample is posted as an event."""
         counts = self.counts.received

@@ -7,6 +7,8 @@ a config file is used as written and a flag changes only what it names (`service
 from __future__ import annotations
 
 import argparse
+import atexit
+import gc
 import logging
 import math
 import sys
@@ -208,10 +210,20 @@ def scenario_resolver(a: argparse.Namespace, robot_id: int | None = None) -> Cal
     return resolve
 
 
+def _skip_final_collection() -> None:
+    """The interpreter's last garbage collection, at exit, walks every object numba, llvmlite and scipy made:
+    0.2-0.3 s of `plume-sim`'s wall time here, for memory the OS takes back anyway. Frozen objects are not
+    collected; files and sessions are closed before this, by the command itself."""
+    gc.freeze()
+
+
 def guarded(run: Callable[[], int]) -> int:
-    """Run a command's body: user errors -> one line + exit 2; Ctrl-C -> exit 130."""
+    """Run a command's body: user errors -> one line + exit 2; Ctrl-C -> exit 130. At exit the process skips
+    its final garbage collection (`_skip_final_collection`)."""
     from services.agent.controller import ControllerError  # noqa: PLC0415
 
+    atexit.unregister(_skip_final_collection)  # registered once, however many commands a process runs (tests)
+    atexit.register(_skip_final_collection)
     try:
         return run()
     except (UsageError, scn.ScenarioError, ControllerError) as e:

@@ -44,6 +44,7 @@ STATS_QUIET_S = 5.0       # ... and as long as Stats keep arriving, until this l
 LOST_WAIT_S = 2.0         # after the coordinator is lost: how long the others' Stats may take to arrive
 LINGER_S = 0.004          # an empty inbox: wait this long before blocking, to take what comes in one wake-up
 INBOX_SAMPLES = 250_000   # the recorder's inbox: about 2000 steps of a 30-robot run before the run waits for it
+BATCH = 1000              # samples taken in one wake-up, at most, before the flush is looked at again
 
 
 class Rejected(msgspec.Struct, frozen=True):
@@ -183,7 +184,10 @@ def run(sc: Scenario | None, out: Path, params: BusParams, prefix: str = "plume"
 
 
 def _record(node: Node, keys: Keys, rec: Recorder, rep: Reporter, end: Ending, where: str) -> int:
-    """Write what arrives until every participant has sent its Stats after Stop; 0, or EXIT_FAILED."""
+    """Write what arrives until every participant has sent its Stats after Stop; 0, or EXIT_FAILED.
+
+    Each wake-up takes everything that has come in (`Node.poll`, up to `BATCH` samples), then checks the
+    flush and the ending once."""
     while True:
         now = time.monotonic()
         if end.done(now):
@@ -191,34 +195,35 @@ def _record(node: Node, keys: Keys, rec: Recorder, rep: Reporter, end: Ending, w
                 rep.log.warning("no Stats from %s within %.0f s of the stop (each participant sends them last)",
                                 ", ".join(sorted(end.missing)), now - (end.stopped_at or now))
             return 0
-        ev = node.recv(min(rec.next_flush_in(now), end.left(now)), linger=LINGER_S)
-        msg = None
-        if ev is not None:
+        ev, taken = node.recv(min(rec.next_flush_in(now), end.left(now)), linger=LINGER_S), 0
+        while ev is not None:
             key, data = ev
             if key == COORDINATOR_LOST:
                 if end.stopped_at is None:
                     rep.log.info("the coordinator is gone: finishing the recording")
                     end.stop(time.monotonic(), LOST_WAIT_S)
-                continue
-            if key in ENDINGS:
+            elif key in ENDINGS:
                 rep.log.info("%s: finishing the recording", ENDINGS[key])
                 return 0
-            try:
-                msg = rec.record(key, data)
-            except OSError as e:
-                rec.broken = True  # the file ends with a partial write: no summary after it
-                return _fail(node, keys, rep, rec, f"cannot write the recording {where}: {e.strerror or e}")
+            else:
+                try:
+                    msg = rec.record(key, data)
+                except OSError as e:
+                    rec.broken = True  # the file ends with a partial write: no summary after it
+                    return _fail(node, keys, rep, rec, f"cannot write the recording {where}: {e.strerror or e}")
+                if isinstance(msg, m.Topology):
+                    end.expected -= {f"robot-{i}" for i in msg.lost}  # a lost robot sends no Stats
+                elif isinstance(msg, m.Stop):
+                    end.stop(time.monotonic())
+                elif isinstance(msg, m.Stats):
+                    end.stats(msg.source, time.monotonic())
+            taken += 1
+            ev = node.poll() if taken < BATCH else None
         try:
             rec.flush_if_due(time.monotonic())
         except OSError as e:
             rec.broken = True
             return _fail(node, keys, rep, rec, f"cannot write the recording {where}: {e.strerror or e}")
-        if isinstance(msg, m.Topology):
-            end.expected -= {f"robot-{i}" for i in msg.lost}  # a lost robot sends no Stats
-        elif isinstance(msg, m.Stop):
-            end.stop(time.monotonic())
-        elif isinstance(msg, m.Stats):
-            end.stats(msg.source, time.monotonic())
 
 
 def _fail(node: Node, keys: Keys, rep: Reporter, rec: Recorder, reason: str) -> int:

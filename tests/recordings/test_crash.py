@@ -44,7 +44,7 @@ SC = scn.with_overrides(scn.load("puff"), robots=0)
 
 
 class FakeNode:
-    """What the recorder loop needs of a bus node: its inbox (`recv`), `put` (kept), counts."""
+    """What the recorder loop needs of a bus node: its inbox (`recv`, `poll`), `put` (kept), counts."""
 
     def __init__(self, events) -> None:
         self.events = collections.deque(events)
@@ -53,6 +53,9 @@ class FakeNode:
 
     def recv(self, timeout: float | None = None, linger: float = 0.0) -> tuple[str, bytes] | None:
         return self.events.popleft() if self.events else None
+
+    def poll(self) -> tuple[str, bytes] | None:  # what is in already: up to the next None (a timeout) in `events`
+        return self.events.popleft() if self.events and self.events[0] is not None else None
 
     def put(self, key: str, data: bytes, schema: str | None = None) -> None:
         self.sent.append((key, data))

@@ -42,3 +42,19 @@ def test_a_quiet_sample_wakes_nobody_and_is_there_at_the_next_look(pair):
     assert time.monotonic() - t0 >= 0.45, "a quiet sample does not end a wait"
     assert got == ("t/in/from/3", b"late neighbour")
     assert robot.recv(0.0) is None
+
+
+def test_poll_hands_out_what_is_in_in_recv_order_and_never_waits(pair):
+    robot, other = pair
+    t0 = time.monotonic()
+    assert robot.poll() is None  # nothing in: at once
+    assert time.monotonic() - t0 < 0.1
+    other.put("t/in/from/1", b"neighbour 1")
+    other.put("t/in/sensors", b"sensors")
+    time.sleep(0.3)  # both have come in
+    robot.post("event")
+    got = []
+    while (ev := robot.poll()) is not None:
+        got.append(ev)
+    assert got == [("t/in/from/1", b"neighbour 1"), ("t/in/sensors", b"sensors"), ("event", b"")]
+    assert robot.counts.received["t/in/sensors"] == 1 and "t/in/wake" not in robot.counts.received
