@@ -348,11 +348,17 @@ def _warn_insecure() -> None:
     print(INSECURE_WARNING, file=sys.stderr, flush=True)
 
 
+# A router's open first spends `scouting/delay` (zenoh's default 500 ms) looking for other routers and peers;
+# ours has nothing to look for (multicast scouting is off, it connects to no one: every process connects to it)
+NO_SCOUTING_DELAY = ("scouting/delay", "0")
+
+
 def open_router(listen: list[str], extra: tuple[tuple[str, str], ...] = ()) -> Node:
     """The embedded router: a session in router mode that listens on `listen`; `extra` may hold access control
     (`services.acl.Access.router`). With RUST_LOG set (e.g. zenoh::net::routing::interceptor=trace), zenoh logs
-    to stderr: that is where the router names each access it denies (user, message kind, key)."""
-    return Node(BusParams(mode="router", listen=tuple(listen), extra=(BLOCK_BEFORE_CLOSE, *extra)))
+    to stderr: that is where the router names each access it denies (user, message kind, key). It opens in
+    milliseconds (`NO_SCOUTING_DELAY`)."""
+    return Node(BusParams(mode="router", listen=tuple(listen), extra=(BLOCK_BEFORE_CLOSE, NO_SCOUTING_DELAY, *extra)))
 
 
 def init_logging() -> None:
