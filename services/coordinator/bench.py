@@ -206,11 +206,11 @@ def acl_columns(n: int, a: argparse.Namespace, workdir: Path, first: tuple) -> s
     return f" | {rp:>21.1f} {ra:>6.1f} {ra / rp:>9.2f} | {cp:.2f}, {ca:.2f}"
 
 
-VERSUS_RUNS = {  # name: the command line after the program (the checks), --out added
-    "sim": ["plume-sim", "--scenario", "paper-multi", "--quiet"],
-    "up30": ["plume-up", "--robots", "30", "--no-progress"],
-    "up100": ["plume-up", "--robots", "100", "--no-progress"],
-    "cold30": ["plume-up", "--robots", "30", "--no-progress"],  # an empty flow cache: the time to the first step
+VERSUS_RUNS = {  # name: the checks as it spells them (progress bars and all, into a file), --out added
+    "sim": ["plume-sim", "--scenario", "paper-multi"],
+    "up30": ["plume-up", "--robots", "30"],
+    "up100": ["plume-up", "--robots", "100"],
+    "cold30": ["plume-up", "--robots", "30"],  # an empty flow cache: the time to the first step
 }
 
 

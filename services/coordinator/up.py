@@ -108,11 +108,12 @@ def watch(node, keys: Keys, run: Run, kids: list[Child], sc: Scenario, progress:
                     t_start = time.monotonic()
                     bar.set_description("running")
                 run.last_step = msg.step
-                bar.update(msg.step - bar.n)
                 wall = time.monotonic() - t_start
-                if wall > 0 and msg.step:
+                if wall > 0 and msg.step:  # drawn with the bar, at most 10 times a second (not once a tick)
                     sps = msg.step / wall
-                    bar.set_postfix_str(f"t={msg.t:.2f}s {sps:.0f} steps/s RTF {sps * sc.clock.dt:.2f}")
+                    bar.set_postfix_str(f"t={msg.t:.2f}s {sps:.0f} steps/s RTF {sps * sc.clock.dt:.2f}",
+                                        refresh=False)
+                bar.update(msg.step - bar.n)
             elif isinstance(msg, m.Stop):
                 run.stop = msg
             elif isinstance(msg, m.Diagnostic):
