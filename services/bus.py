@@ -353,12 +353,16 @@ def _warn_insecure() -> None:
 NO_SCOUTING_DELAY = ("scouting/delay", "0")
 
 
+def router_params(listen: list[str], extra: tuple[tuple[str, str], ...] = ()) -> BusParams:
+    """How the embedded router joins: router mode, listening on `listen`, opening in milliseconds
+    (`NO_SCOUTING_DELAY`); `extra` may hold access control (`services.acl.Access.router`)."""
+    return BusParams(mode="router", listen=tuple(listen), extra=(BLOCK_BEFORE_CLOSE, NO_SCOUTING_DELAY, *extra))
+
+
 def open_router(listen: list[str], extra: tuple[tuple[str, str], ...] = ()) -> Node:
-    """The embedded router: a session in router mode that listens on `listen`; `extra` may hold access control
-    (`services.acl.Access.router`). With RUST_LOG set (e.g. zenoh::net::routing::interceptor=trace), zenoh logs
-    to stderr: that is where the router names each access it denies (user, message kind, key). It opens in
-    milliseconds (`NO_SCOUTING_DELAY`)."""
-    return Node(BusParams(mode="router", listen=tuple(listen), extra=(BLOCK_BEFORE_CLOSE, NO_SCOUTING_DELAY, *extra)))
+    """The embedded router (`router_params`). With RUST_LOG set (e.g. zenoh::net::routing::interceptor=trace),
+    zenoh logs to stderr: that is where the router names each access it denies (user, message kind, key)."""
+    return Node(router_params(listen, extra))
 
 
 def init_logging() -> None:

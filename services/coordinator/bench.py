@@ -266,16 +266,23 @@ def versus(a: argparse.Namespace) -> int:
         for name in a.runs:
             argv = VERSUS_RUNS[name]
             times: dict[Path, list[float]] = {a.baseline: [], ours: []}
+            starts: dict[Path, list[float]] = {a.baseline: [], ours: []}  # plume-up: start to the first step
             for _ in range(a.repeat):
                 for d in (a.baseline, ours):
                     cache = root / f"cold-{time.monotonic_ns()}" if name == "cold30" else warm[d]
                     wall, first = _timed([str(d / argv[0]), *argv[1:]],
                                          {**os.environ, "PLUME_CACHE_DIR": str(cache)}, root)
+                    if first is not None:
+                        starts[d].append(first)
                     if name == "cold30" and first is None:  # its .log never said that the first step began
                         continue
                     times[d].append(first if name == "cold30" else wall)
             b, o = _median(times[a.baseline]), _median(times[ours])
-            print(f"{name:>6} {b:>11.1f} {o:>8.1f} {o / b:>14.2f}   {' '.join(argv)}", flush=True)
+            first_step = ""
+            if name in ("up30", "up100") and starts[a.baseline] and starts[ours]:
+                first_step = (f"   (first step after {_median(starts[a.baseline]):.1f} s and "
+                              f"{_median(starts[ours]):.1f} s)")
+            print(f"{name:>6} {b:>11.1f} {o:>8.1f} {o / b:>14.2f}   {' '.join(argv)}{first_step}", flush=True)
             if not (times[a.baseline] and times[ours]):
                 print("       (nan: that installation's .log never said when its first step began)")
     return 0

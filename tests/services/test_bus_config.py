@@ -8,7 +8,7 @@ import time
 import pytest
 import zenoh
 
-from services.bus import BusParams, Node, free_port, make_config
+from services.bus import BusParams, Node, free_port, make_config, router_params
 from services.errors import BusError
 
 
@@ -58,3 +58,13 @@ def test_flags_override_only_what_they_name(tmp_path):
     conf = make_config(BusParams(config_file=f, mode="client"))
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:1"]
     assert json.loads(conf.get_json("mode")) == "client"
+
+
+def test_the_embedded_router_spends_no_time_scouting():
+    """zenoh's routers look for other routers and peers for `scouting/delay` (500 ms) before their open returns;
+    ours is dialled by everyone and dials no one, with multicast scouting off."""
+    conf = make_config(router_params(["tcp/127.0.0.1:7447"], (("transport/unicast/max_sessions", "2000"),)))
+    assert json.loads(conf.get_json("mode")) == "router"
+    assert json.loads(conf.get_json("scouting/delay")) == 0
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("transport/unicast/max_sessions")) == 2000  # what the caller adds holds
