@@ -122,6 +122,25 @@ def test_chunks_reach_the_file_within_the_flush_time(tmp_path):
     assert got.truncated and [t.step for t in got.truth()] == [0, 1, 2]
 
 
+def test_a_backlog_is_taken_in_batches_and_the_flush_is_looked_at_between_them(tmp_path, monkeypatch):
+    """All that is in is taken per wake-up (`Node.poll`), but at most `BATCH` samples before the flush is looked
+    at: a recorder that is behind still closes its chunks on time."""
+    monkeypatch.setattr(recorder, "BATCH", 7)
+    run = _run_of(40)  # 42 samples, all in at once: one wake-up
+    node = FakeNode(run)
+    obs = _observer(tmp_path, chunk_size=1 << 20)
+    looked: list[int] = []  # samples recorded when the flush was looked at
+    rec = recorder.Recorder(obs, K, flush_every=0.0)
+    flush_if_due = rec.flush_if_due
+    monkeypatch.setattr(rec, "flush_if_due",
+                        lambda now: (looked.append(sum(obs.writer.counts.values())), flush_if_due(now)))
+    code = recorder._record(node, K, rec, Reporter(node, K, "recorder"), recorder.Ending({"x"}, 0), "test.mcap")
+    assert code == 0 and not node.events
+    assert looked == list(range(7, 42, 7)) + [42], looked
+    obs.finish()
+    assert [(t, d) for t, _, _, d in read_recording(tmp_path / "rec.mcap")] == run
+
+
 class SmallDisk(io.BytesIO):
     """A disk that fills up after `limit` bytes."""
 
