@@ -120,5 +120,7 @@ def run(sc: Scenario | None, params: BusParams, prefix: str = "plume", wait: flo
         serve_forever(node, keys, rep, part)
         if world.clamped:
             rep.diag(*part.step_time(), "info", "commands capped", f"{world.clamped} at v_max")
+        if world.held:
+            rep.diag(*part.step_time(), "info", "robots held at the domain's edge", f"{world.held} robot steps")
         rep.publish_stats()
     return 0

@@ -64,6 +64,9 @@ class World:
         self.theta = np.full(n, math.radians(sc.robots.deploy.heading))
         self.v_max = sc.robots.control.v_max
         self.clamped = 0  # commands the world had to cap at v_max (the agent should have)
+        self.held = 0     # robot steps that ended on the domain's edge, the move beyond it not made
+        self._lo = np.array([sc.domain.x[0], sc.domain.y[0]], dtype=float)
+        self._hi = np.array([sc.domain.x[1], sc.domain.y[1]], dtype=float)
         self._sampler: tuple[int, FieldSampler] | None = None
         self.spin_up()
 
@@ -118,7 +121,9 @@ class World:
                         laplacian_c=lap[j], v=Vec2(*v[j]), epoch=epoch) for j, rid in enumerate(self.ids)]
 
     def apply(self, cmds: Sequence[Command]) -> None:
-        """Integrate (2) over dt with each robot's tau and yaw rate r (explicit Euler, robot order)."""
+        """Integrate (2) over dt with each robot's tau and yaw rate r (explicit Euler, robot order). A robot the
+        step would take out of the domain stops on its edge (`held` counts such steps): its sensors would be
+        refused as impossible (`services.agent.node.Mailbox`), and the field is not modelled beyond it."""
         by_id = {c.id: c for c in cmds}
         if sorted(by_id) != self.ids:
             raise ValueError(f"commands for {sorted(by_id)} but robots are {self.ids}")
@@ -131,6 +136,10 @@ class World:
                 self.clamped += int(over.sum())
                 tau[over] *= (self.v_max / speed[over])[:, None]
         self.x = self.x + self.dt * np.einsum("nij,nj->ni", rotation(self.theta), tau)
+        outside = (self.x < self._lo) | (self.x > self._hi)
+        if outside.any():  # the domain is the water there is: a robot that reaches its edge stays on it
+            self.held += int(outside.any(axis=1).sum())
+            self.x = np.clip(self.x, self._lo, self._hi)
         self.theta = self.theta + self.dt * r
         self.robot_steps += 1
 

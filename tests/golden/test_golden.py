@@ -15,6 +15,11 @@ History of the hashes (the scenario uses a uniform flow, so the flow solver cann
   changed. With the numpy sampler (`FieldSampler(..., backend="numpy")`) the previous hashes come back exactly;
   against it the positions differ by at most 7.1e-15 m (working method), 5.8e-10 m (as printed) and 1.2e-14 m
   (noise), and the first plan's trajectory is within 5.3e-15 m.
+- the printed-laws run regenerated when the world kept its robots in the domain (a robot whose step would
+  leave it stops on its edge, `World.apply`): as printed, robot 5 reaches the edge at step 31 and robots 1 and 5
+  spend 99 robot steps on it; before, they left the domain, where a robot process refuses its sensors and the
+  distributed run lost them while `plume-sim` went on. The other two runs never reach the edge: their hashes
+  are unchanged.
 A change that alters the physics or the laws regenerates them (`python -m tests.golden.test_golden`) and says
 why, here and in its commit message.
 """
@@ -35,7 +40,7 @@ SCENARIO = Path(__file__).with_name("uniform-team.toml")
 GOLDEN = [
     ("working method", {}, "31873fa183fbbaca0f2d0e7266ec8f1f4ff1ad38ea53b3d89b59875b44855454"),
     ("(18) and (19c) as printed", {"robots.control.follower": "printed", "robots.control.boundary": "printed"},
-     "00e779e2c983b2c60462aca2a763f054eac39de71441ff7b5aca2dc77687bce9"),
+     "967f25efc4fa73562a3dad23b2ce34f8925425c4b0d2eb7f8c6ca6051b574441"),
     ("sensor noise, seed 3", {"robots.noise.c": 0.002, "robots.noise.grad_c": 0.002, "seed": 3},
      "3494a0d6bc2b912d607aeb00863060d914c8e5701477e2e72d8781290ef22777"),
 ]

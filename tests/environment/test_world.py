@@ -1,0 +1,32 @@
+"""The world's robots stay in the domain: a step that would leave it ends on its edge, and is counted.
+
+A robot process refuses sensors outside the domain (`services.agent.node.Mailbox`): were the world to let a robot
+out, the distributed run would lose it while the in-process one went on."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from schemas import messages as m
+from schemas.scenario import load, with_overrides
+from services.environment.world import World
+
+
+def _cmd(i: int, tx: float, ty: float) -> m.Command:
+    return m.Command(step=0, t=0.0, id=i, tau=m.Vec2(tx, ty), r=0.0, telemetry={})
+
+
+def test_a_robot_stops_on_the_domain_edge_and_the_others_move_as_integrated():
+    sc = with_overrides(load("puff"), robots=3)
+    w = World(sc)
+    (x0, x1), (y0, y1) = sc.domain.x, sc.domain.y
+    xm, ym = (x0 + x1) / 2, (y0 + y1) / 2
+    w.x = np.array([[x1 - 0.001, ym], [xm, ym], [x0 + 0.001, y0 + 0.001]])
+    w.theta = np.zeros(3)  # body frame = world frame: tau is the velocity
+    v = 1.0 if w.v_max is None else min(1.0, w.v_max)
+    w.apply([_cmd(1, v, 0.0), _cmd(2, 0.0, v), _cmd(3, -v, -v)])
+    assert (w.x[0, 0], w.x[0, 1]) == (x1, ym)  # held on the edge x = x1, its move along the edge kept
+    assert (w.x[1, 0], w.x[1, 1]) == (xm, ym + sc.clock.dt * v)  # inside: the plain Euler step, exactly
+    assert (w.x[2, 0], w.x[2, 1]) == (x0, y0)  # into the corner
+    assert w.held == 2  # robot steps, however many coordinates were held
+    assert all(sc.domain.contains((float(p[0]), float(p[1]))) for p in w.x)  # what the robots will accept
