@@ -258,10 +258,8 @@ class Node:
         if self._inbox is None:
             raise RuntimeError("Node.recv before Node.listen")
         while True:
-            if self._quiet is not None and (q := self._quiet.try_recv()) is not None:
-                key = str(q.key_expr)
-                self.counts.received[key] += 1
-                return key, q.payload.to_bytes()
+            if (got := self._quiet_one()) is not None:
+                return got
             s, self._held = self._held or self._inbox.try_recv(), None  # arrived before the events posted since
             if s is None:
                 if self._events:
@@ -279,8 +277,16 @@ class Node:
                 if not self._events and time.monotonic() >= deadline:
                     return None
                 continue
-            self.counts.received[key] += 1
-            return key, s.payload.to_bytes()
+            return self._counted(key, s)
+
+    def _counted(self, key: str, s: zenoh.Sample) -> tuple[str, bytes]:
+        self.counts.received[key] += 1
+        return key, s.payload.to_bytes()
+
+    def _quiet_one(self) -> tuple[str, bytes] | None:
+        """The next sample of the quiet inbox, if one is in."""
+        q = self._quiet.try_recv() if self._quiet is not None else None
+        return None if q is None else self._counted(str(q.key_expr), q)
 
     def poll(self) -> tuple[str, bytes] | None:
         """What `recv` would hand out now, without waiting or arming a timeout: the next sample or event that is
@@ -288,18 +294,15 @@ class Node:
         if self._inbox is None:
             raise RuntimeError("Node.poll before Node.listen")
         while True:
-            if self._quiet is not None and (q := self._quiet.try_recv()) is not None:
-                key = str(q.key_expr)
-                self.counts.received[key] += 1
-                return key, q.payload.to_bytes()
+            if (got := self._quiet_one()) is not None:
+                return got
             s, self._held = self._held or self._inbox.try_recv(), None
             if s is None:
                 return self._events.popleft() if self._events else None
             key = str(s.key_expr)
             if key == self._wake_key:  # a timeout's wake-up: `recv` arms its own again
                 continue
-            self.counts.received[key] += 1
-            return key, s.payload.to_bytes()
+            return self._counted(key, s)
 
     def subscribe(self, key: str) -> None:
         """Rare traffic outside the inbox (a Stop, a Topology): each sample is posted as an event."""

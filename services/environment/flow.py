@@ -108,10 +108,9 @@ class ProjectionStepper:
         self.grid, self.re, self.walls, self.dt = grid, float(re), walls, float(dt)
         nx, ny, hx, hy = grid.nx, grid.ny, grid.hx, grid.hy
         a = dt / re
-        eye = scipy.sparse.identity
-        lap_u = scipy.sparse.kron(eye(ny), _k1(nx - 1, hx, 2)) + scipy.sparse.kron(_k1(ny, hy, 3), eye(nx - 1))
-        lap_v = scipy.sparse.kron(eye(ny - 1), _k1(nx, hx, 3)) + scipy.sparse.kron(_k1(ny - 1, hy, 2), eye(nx))
-        kron = scipy.sparse.kron
+        eye, kron = scipy.sparse.identity, scipy.sparse.kron
+        lap_u = kron(eye(ny), _k1(nx - 1, hx, 2)) + kron(_k1(ny, hy, 3), eye(nx - 1))
+        lap_v = kron(eye(ny - 1), _k1(nx, hx, 3)) + kron(_k1(ny - 1, hy, 2), eye(nx))
         lap_p = scipy.sparse.lil_matrix(kron(eye(ny), _k1(nx, hx, 1)) + kron(_k1(ny, hy, 1), eye(nx)))
         lap_p[0, 0] *= 1.5  # Seibold's pin: exact (p[0, 0] = 0) because the right-hand side sums to zero
         self._solve_u = _factor(eye(lap_u.shape[0]) + a * lap_u).solve

@@ -141,7 +141,7 @@ def _factor(a: scipy.sparse.spmatrix):  # -> scipy's SuperLU, which has no publi
     import scipy.sparse.linalg  # noqa: PLC0415 (loaded when a flow is solved; scipy < 1.16 does not load it lazily)
 
     return scipy.sparse.linalg.splu(scipy.sparse.csc_matrix(a), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                options={"SymmetricMode": True})
+                                    options={"SymmetricMode": True})
 
 
 @dataclass(frozen=True)
@@ -183,10 +183,9 @@ class SteadySystem:
         b_u[0], b_u[-1] = 2.0 * walls.u_south / hy**2, 2.0 * walls.u_north / hy**2
         b_v[:, 0], b_v[:, -1] = 2.0 * walls.v_west / hx**2, 2.0 * walls.v_east / hx**2
         self.b = np.r_[b_u.ravel(), b_v.ravel()]
-        self.g = scipy.sparse.vstack([_kron(_eye(ny), _dif(nx)) / hx, _kron(_dif(ny), _eye(nx)) / hy],
-                           format="csr")
+        self.g = scipy.sparse.vstack([_kron(_eye(ny), _dif(nx)) / hx, _kron(_dif(ny), _eye(nx)) / hy], format="csr")
         self.c = scipy.sparse.vstack([_kron(_dif(ny + 1) @ _pad(ny - 1), _eye(nx - 1)) / hy,
-                            -_kron(_eye(ny - 1), _dif(nx + 1) @ _pad(nx - 1)) / hx], format="csr")
+                                      -_kron(_eye(ny - 1), _dif(nx + 1) @ _pad(nx - 1)) / hx], format="csr")
         self.ct = self.c.T.tocsr()
         self.fluxes = self._fluxes()
 
@@ -344,7 +343,7 @@ def _gmres(op: scipy.sparse.linalg.LinearOperator, r: np.ndarray, lu) -> tuple[n
 
     pre = scipy.sparse.linalg.LinearOperator(op.shape, lambda w: lu.solve(op @ w))
     d, info = scipy.sparse.linalg.gmres(pre, lu.solve(r), rtol=GMRES_RTOL, atol=0.0, restart=GMRES_MAX, maxiter=1,
-                    callback=its.append, callback_type="pr_norm")
+                                        callback=its.append, callback_type="pr_norm")
     return d, len(its), info == 0
 
 
