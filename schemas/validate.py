@@ -8,27 +8,57 @@ about the robot whose key it came on.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import msgspec
 
 from schemas import messages as m
 from schemas.keys import TABLE, Keys
 
 
+class _Route(NamedTuple):
+    """What a key says about the messages that arrive on it, worked out once per key."""
+
+    kind: type
+    decoder: msgspec.json.Decoder
+    robot: int | None   # {i}: the robot a Sensors or Command is about, the receiver of a NeighbourMsg
+    sender: int | None  # {j}: the sender of a NeighbourMsg
+
+
+_routes: dict[tuple[str, str], _Route | None] = {}
+
+
+def _route(keys: Keys, key: str) -> _Route | None:
+    try:
+        return _routes[keys.prefix, key]
+    except KeyError:
+        pass
+    hit = keys.match(key)
+    out = None
+    if hit is not None:
+        name, fields = hit
+        kind = TABLE[name].kind
+        i, j = fields.get("i"), fields.get("j")
+        out = _Route(kind, m.decoder(kind), None if i is None else int(i), None if j is None else int(j))
+    if len(_routes) < 1_000_000:  # a flood of made-up keys must not grow it without bound
+        _routes[keys.prefix, key] = out
+    return out
+
+
 def decode(keys: Keys, key: str, data: bytes) -> tuple[msgspec.Struct | None, str | None]:
     """(message, None) if acceptable, else (None, reason)."""
-    hit = keys.match(key)
-    if hit is None:
+    r = _route(keys, key)
+    if r is None:
         return None, f"no message type for key {key}"
-    name, fields = hit
-    kind = TABLE[name].kind
     try:
-        msg = m.decoder(kind).decode(data)
+        msg = r.decoder.decode(data)
     except msgspec.ValidationError as e:
-        return None, f"invalid {kind.__name__} ({e})"
+        return None, f"invalid {r.kind.__name__} ({e})"
     except msgspec.DecodeError:
         return None, f"undecodable payload ({len(data)} bytes)"
-    if isinstance(msg, m.Sensors | m.Command) and msg.id != int(fields["i"]):
-        return None, f"{kind.__name__} for robot {msg.id} on robot {fields['i']}'s key"
-    if isinstance(msg, m.NeighbourMsg) and (msg.sender, msg.receiver) != (int(fields["j"]), int(fields["i"])):
-        return None, f"message {msg.sender}->{msg.receiver} on the key of {fields['j']}->{fields['i']}"
+    kind = r.kind
+    if (kind is m.Sensors or kind is m.Command) and msg.id != r.robot:
+        return None, f"{kind.__name__} for robot {msg.id} on robot {r.robot}'s key"
+    if kind is m.NeighbourMsg and (msg.sender != r.sender or msg.receiver != r.robot):
+        return None, f"message {msg.sender}->{msg.receiver} on the key of {r.sender}->{r.robot}"
     return msg, None

@@ -11,6 +11,7 @@ import atexit
 import gc
 import logging
 import math
+import os
 import sys
 from collections.abc import Callable
 from datetime import datetime
@@ -217,14 +218,43 @@ def _skip_final_collection() -> None:
     gc.freeze()
 
 
+SCHEDULER_ENV = "PLUME_SCHEDULER"  # "batch" (the default) or "inherit": the policy the process was started with
+
+
+def batch_scheduling() -> bool:
+    """Put this thread, and every thread and process it starts from now on, under Linux's SCHED_BATCH policy.
+
+    A lock-step run is a batch job: what counts is how much of the two cores goes to the step, not how fast a
+    thread that wakes gets the core. Under the default policy each of the ~500 wake-ups of a 30-robot step may
+    preempt the thread that is running (about 260 involuntary context switches a step); under SCHED_BATCH a
+    woken thread waits for the running one to block, which it does within microseconds here. `plume-up --robots
+    30` ran 12 % faster so (README, "Speed"). Only the default policy is changed: a process started under
+    another (``chrt -f`` for hardware in the loop) keeps it, and so does one with PLUME_SCHEDULER=inherit.
+    True when the policy was changed."""
+    how = os.environ.get(SCHEDULER_ENV, "batch")
+    if how not in ("batch", "inherit"):
+        raise UsageError(f"{SCHEDULER_ENV}={how!r}: batch (the default) or inherit")
+    if how == "inherit" or not hasattr(os, "SCHED_BATCH"):  # only Linux has it
+        return False
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            return False
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except OSError:  # a sandbox that forbids it: run as we are
+        return False
+    return True
+
+
 def guarded(run: Callable[[], int]) -> int:
-    """Run a command's body: user errors -> one line + exit 2; Ctrl-C -> exit 130. At exit the process skips
-    its final garbage collection (`_skip_final_collection`)."""
+    """Run a command's body: user errors -> one line + exit 2; Ctrl-C -> exit 130. The command runs under
+    SCHED_BATCH (`batch_scheduling`); at exit the process skips its final garbage collection
+    (`_skip_final_collection`)."""
     from services.agent.controller import ControllerError  # noqa: PLC0415
 
     atexit.unregister(_skip_final_collection)  # registered once, however many commands a process runs (tests)
     atexit.register(_skip_final_collection)
     try:
+        batch_scheduling()
         return run()
     except (UsageError, scn.ScenarioError, ControllerError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -251,6 +251,8 @@ def versus(a: argparse.Namespace) -> int:
     worktree of an older commit with its own venv), run in turn so that drift on a shared machine hits both alike;
     each with its own warm flow cache, but cold30, which starts from an empty one."""
     ours = Path(sys.executable).parent
+    if hasattr(os, "SCHED_OTHER"):  # the commands start under a shell's policy, as the issue's check starts them
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # (not this command's SCHED_BATCH)
     for d in (a.baseline, ours):
         if not (d / "plume-up").exists():
             raise UsageError(f"{d} holds no plume-up: give --baseline the bin directory of an installation")

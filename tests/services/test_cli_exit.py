@@ -1,13 +1,21 @@
-"""A command skips the interpreter's final garbage collection: its objects are frozen at exit, once."""
+"""What every command does around its body: it runs under SCHED_BATCH, its zenoh clients read with one RX worker,
+and it skips the interpreter's final garbage collection (its objects are frozen at exit, once)."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+import threading
+
+import pytest
+
+from services import cli
+from services.errors import UsageError
 
 SCRIPT = """
 import atexit, gc
-import services.cli as cli
+from services import cli
 runs = []
 freeze = cli._skip_final_collection
 cli._skip_final_collection = lambda: (runs.append(1), freeze())
@@ -23,3 +31,83 @@ def test_objects_are_frozen_at_exit_by_one_handler():
     runs, frozen = (int(x) for x in r.stdout.split())
     assert runs == 1, "one exit handler, however many commands ran"
     assert frozen > 10_000, "what the process made is frozen before the interpreter's last collection"
+
+
+def _policy_after(env: str | None, start: int) -> tuple[object, int]:
+    """What `batch_scheduling` returns, and the policy it leaves, in a thread of its own that starts under
+    `start` (a thread's policy is its own: the test process keeps its policy)."""
+    out: list = []
+
+    def body() -> None:
+        os.sched_setscheduler(0, start, os.sched_param(0))
+        try:
+            out.append(cli.batch_scheduling())
+        except Exception as e:
+            out.append(e)
+        out.append(os.sched_getscheduler(0))
+
+    old = os.environ.pop(cli.SCHEDULER_ENV, None)
+    try:
+        if env is not None:
+            os.environ[cli.SCHEDULER_ENV] = env
+        t = threading.Thread(target=body)
+        t.start()
+        t.join()
+    finally:
+        os.environ.pop(cli.SCHEDULER_ENV, None)
+        if old is not None:
+            os.environ[cli.SCHEDULER_ENV] = old
+    return out[0], out[1]
+
+
+LINUX = pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="the scheduling policies are Linux's")
+
+
+@LINUX
+def test_a_command_runs_under_sched_batch_unless_told_to_inherit():
+    assert _policy_after(None, os.SCHED_OTHER) == (True, os.SCHED_BATCH)
+    assert _policy_after("batch", os.SCHED_OTHER) == (True, os.SCHED_BATCH)
+    assert _policy_after("inherit", os.SCHED_OTHER) == (False, os.SCHED_OTHER)
+    err, policy = _policy_after("fast", os.SCHED_OTHER)
+    assert isinstance(err, UsageError) and "PLUME_SCHEDULER='fast'" in str(err) and policy == os.SCHED_OTHER
+
+
+@LINUX
+def test_a_policy_the_user_chose_is_kept():
+    """Only the default policy is changed (a user's chrt for hardware in the loop stays): SCHED_IDLE, which
+    anyone may choose, stands for it."""
+    assert _policy_after(None, os.SCHED_IDLE) == (False, os.SCHED_IDLE)
+
+
+def test_a_command_given_a_bad_policy_says_so_in_one_line():
+    env = {**os.environ, cli.SCHEDULER_ENV: "fast"}
+    r = subprocess.run([sys.executable, "-c", "import sys, services.cli as c; sys.exit(c.guarded(lambda: 0))"],
+                       capture_output=True, text=True, env=env, timeout=60, check=False)
+    assert (r.returncode, r.stderr.strip()) == (2, "error: PLUME_SCHEDULER='fast': batch (the default) or inherit")
+
+
+CLIENT_SCRIPT = """
+import os, sys
+from services.bus import CLIENT_RUNTIME, BusParams, Node, free_port, router_params
+port = free_port()
+with Node(router_params([f"tcp/127.0.0.1:{port}"])):
+    router_env = os.environ.get("ZENOH_RUNTIME")
+    if sys.argv[1] == "client":
+        with Node(BusParams(connect=(f"tcp/127.0.0.1:{port}",))):
+            pass
+print(router_env, os.environ.get("ZENOH_RUNTIME") == CLIENT_RUNTIME)
+"""
+
+
+GIVEN = "(rx: (worker_threads: 3))"
+
+
+@pytest.mark.parametrize(("role", "given", "want"), [("router", None, "None False"), ("client", None, "None True"),
+                                                     ("client", GIVEN, f"{GIVEN} False")])
+def test_a_client_reads_its_link_with_one_rx_worker_unless_told_otherwise(role, given, want):
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if given is not None:
+        env["ZENOH_RUNTIME"] = given
+    r = subprocess.run([sys.executable, "-c", CLIENT_SCRIPT, role], capture_output=True, text=True, env=env,
+                       check=True, timeout=60)
+    assert r.stdout.split("\n")[0] == want
