@@ -16,7 +16,9 @@ import numpy as np
 
 from recordings import metrics
 from recordings.mcap_io import Recording, RecordingError
-from schemas.messages import Diagnostic, Truth
+from schemas.messages import Diagnostic, FieldSnapshot, Truth
+
+READS = (Truth, FieldSnapshot, Diagnostic)  # what `analyze` and the figure read: `read_recording(path, READS)`
 
 
 @dataclass
@@ -94,7 +96,7 @@ def analyze(rec: Recording) -> Analysis:
         if rec.truncated:
             raise RecordingError(f"{rec.path}: recording truncated before any complete /truth message "
                                  f"({rec.problem})")
-        if not rec.messages:
+        if not rec.topics:
             raise RecordingError(f"{rec.path}: empty recording (no messages)")
         topics = list(rec.topics)
         more = f", ... ({len(topics)} topics)" if len(topics) > 4 else ""

@@ -12,7 +12,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import struct
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, NamedTuple
@@ -64,13 +64,13 @@ class _Writer(Writer):
         stats = self._Writer__statistics
         if stats.message_count == 0 or log_time < stats.message_start_time:
             stats.message_start_time = log_time
-        if log_time > stats.message_end_time:
+        if log_time > stats.message_end_time:  # noqa: PLR1730 (a comparison costs less than a call, per message)
             stats.message_end_time = log_time
         stats.channel_message_counts[channel_id] += 1
         stats.message_count += 1
         if cb.num_messages == 0 or log_time < cb.message_start_time:
             cb.message_start_time = log_time
-        if log_time > cb.message_end_time:
+        if log_time > cb.message_end_time:  # noqa: PLR1730
             cb.message_end_time = log_time
         index = cb.message_indices.get(channel_id)
         if index is None:
@@ -315,6 +315,8 @@ class Recording:
     `unread_bytes`: bytes after the last complete record read (None when the file is complete).
     `lost_messages`: messages known to be missing (from the summary's statistics), None if unknown.
     `protocol` and `keys` come from the "run" metadata (protocol 1 recordings have neither: prefix "plume").
+    `counts`: messages per topic of the whole file, when `messages` holds only some topics (`read_recording`'s
+    `kinds`); None when it holds them all.
     """
 
     path: Path | None
@@ -325,6 +327,7 @@ class Recording:
     lost_messages: int | None = None
     problem: str = ""
     attachments: list[tuple[str, str, bytes]] = field(default_factory=list)  # name, media type, data
+    counts: dict[str, int] | None = None
     _by_topic: dict[str, list[tuple[int, bytes]]] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
@@ -343,7 +346,9 @@ class Recording:
 
     @property
     def topics(self) -> dict[str, int]:
-        """Message count per topic."""
+        """Message count per topic (of the whole file, also when only some topics were read)."""
+        if self.counts is not None:
+            return dict(self.counts)
         return {topic: len(msgs) for topic, msgs in self._by_topic.items()}
 
     def find_topics(self, name: str) -> list[str]:
@@ -445,19 +450,26 @@ def check_magic(path: Path) -> int:
     return size
 
 
-def _read_complete(f: IO[bytes], path: Path) -> Recording | None:
-    """Read with the seeking reader; None if the file has no valid footer."""
+def _read_complete(f: IO[bytes], path: Path, kinds: frozenset[str] | None = None) -> Recording | None:
+    """Read with the seeking reader; None if the file has no valid footer. `kinds`: schema names to keep (see
+    `read_recording`)."""
     reader = SeekingReader(f)
     try:
         summary = reader.get_summary()
     except Exception:  # whatever is wrong at the end, the linear pass below copes
         return None
+    meta = [(r.name, dict(r.metadata)) for r in reader.iter_metadata()]
+    files = [(a.name, a.media_type, a.data) for a in reader.iter_attachments()]
+    run = {k: v for name, d in meta if name == "run" for k, v in d.items()}
+    if kinds is not None and summary is not None and run.get("protocol") == str(m.PROTOCOL):
+        picked = _indexed_messages(f, summary, kinds)
+        if picked is not None:
+            msgs, counts, lost = picked
+            return Recording(path, msgs, meta, lost_messages=lost, attachments=files, counts=counts)
     msgs = _chunked_messages(f, summary) if summary is not None else None
     if msgs is None:
         msgs = [(channel.topic, schema.name if schema else "", message.log_time, message.data)
                 for schema, channel, message in reader.iter_messages(log_time_order=False)]
-    meta = [(r.name, dict(r.metadata)) for r in reader.iter_metadata()]
-    files = [(a.name, a.media_type, a.data) for a in reader.iter_attachments()]
     lost = None
     if summary is not None and summary.statistics is not None:
         lost = max(0, summary.statistics.message_count - len(msgs))
@@ -486,12 +498,7 @@ def _chunked_messages(f: IO[bytes], summary) -> list[MessageTuple] | None:
         unpack = decompress.get(index.compression)
         if unpack is None:
             return None
-        f.seek(index.chunk_start_offset)
-        raw = f.read(index.chunk_length)
-        *_, size, _crc, name_len = _CHUNK_HEAD.unpack_from(raw)
-        at = _CHUNK_HEAD.size + name_len
-        (records_len,) = struct.unpack_from("<Q", raw, at)
-        body = unpack(raw[at + 8: at + 8 + records_len], size)
+        body = _chunk_body(f, index, unpack)
         pos, end = 0, len(body)
         while pos < end:
             op, length = head.unpack_from(body, pos)
@@ -507,6 +514,71 @@ def _chunked_messages(f: IO[bytes], summary) -> list[MessageTuple] | None:
     if len(out) != summary.statistics.message_count:
         return None
     return out
+
+
+_INDEX_HEAD = struct.Struct("<BQHI")     # a message index: opcode, record length, channel id, bytes of (time, offset)
+_OP_MESSAGE_INDEX = 0x07
+
+
+def _chunk_body(f: IO[bytes], index, unpack: Callable[[bytes, int], bytes]) -> bytes:
+    """The records of one chunk, decompressed."""
+    f.seek(index.chunk_start_offset)
+    raw = f.read(index.chunk_length)
+    *_, size, _crc, name_len = _CHUNK_HEAD.unpack_from(raw)
+    at = _CHUNK_HEAD.size + name_len
+    (records_len,) = struct.unpack_from("<Q", raw, at)
+    return unpack(raw[at + 8: at + 8 + records_len], size)
+
+
+def _indexed_messages(f: IO[bytes], summary, kinds: frozenset[str]) \
+        -> tuple[list[MessageTuple], dict[str, int], int] | None:
+    """(messages, count per topic of the whole file, messages missing) of the channels whose schema is in `kinds`,
+    in file order, found through each chunk's message index: only those records are parsed (a 30-robot run's
+    summary needs 1 message in 100). The counts come from the summary's statistics. None when the file is not
+    laid out so (a chunk without message indexes, an unknown compression): then the caller reads everything."""
+    st = summary.statistics
+    if st is None or not summary.chunk_indexes:
+        return None
+    names = {sid: sch.name for sid, sch in summary.schemas.items()}
+    every = {cid: (ch.topic, names.get(ch.schema_id, "")) for cid, ch in summary.channels.items()}
+    channels = {cid: ts for cid, ts in every.items() if ts[1] in kinds}
+    counts: dict[str, int] = {}
+    for cid, n in st.channel_message_counts.items():
+        if cid in every and n:
+            counts[every[cid][0]] = counts.get(every[cid][0], 0) + n
+    decompress = _decompressors()
+    head, msg = _RECORD_HEAD, _MESSAGE_HEAD
+    out: list[MessageTuple] = []
+    for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+        if not index.message_index_offsets and index.message_index_length == 0:
+            return None  # a writer that indexes nothing: no way to know what the chunk holds but to read it
+        wanted = [index.message_index_offsets[c] for c in channels if c in index.message_index_offsets]
+        if not wanted:
+            continue
+        unpack = decompress.get(index.compression)
+        if unpack is None:
+            return None
+        base = index.chunk_start_offset + index.chunk_length
+        f.seek(base)
+        region = f.read(index.message_index_length)
+        offsets: list[int] = []
+        for off in wanted:
+            op, _length, _cid, pairs_len = _INDEX_HEAD.unpack_from(region, off - base)
+            if op != _OP_MESSAGE_INDEX:
+                return None
+            offsets += struct.unpack_from(f"<{pairs_len // 8}Q", region, off - base + _INDEX_HEAD.size)[1::2]
+        body = _chunk_body(f, index, unpack)
+        for pos in sorted(offsets):
+            op, length = head.unpack_from(body, pos)
+            if op != _OP_MESSAGE:
+                return None
+            cid, _seq, log_time, _pub = msg.unpack_from(body, pos + head.size)
+            if cid not in channels:
+                return None
+            topic, schema = channels[cid]
+            out.append((topic, schema, log_time, body[pos + head.size + msg.size: pos + head.size + length]))
+    expected = sum(st.channel_message_counts.get(cid, 0) for cid in channels)
+    return out, counts, max(0, expected - len(out))
 
 
 def _decompressors() -> dict[str, Callable[[bytes, int], bytes]]:
@@ -574,15 +646,18 @@ def _read_partial(f: IO[bytes], path: Path, size: int) -> Recording:
                      attachments=files)
 
 
-def read_recording(path: str | os.PathLike[str]) -> Recording:
+def read_recording(path: str | os.PathLike[str], kinds: Iterable[type] | None = None) -> Recording:
     """Read every message of an MCAP file; tolerate a missing footer (see `Recording.truncated`).
 
+    `kinds`: only the messages of these types are needed (the analysis reads Truth, FieldSnapshot and
+    Diagnostic). A complete file of this protocol then yields only those, found through the chunks' message
+    indexes, with `Recording.topics` still counting every topic; any other file is read whole.
     Raises `RecordingError` (one line) for a missing, empty or non-MCAP file.
     """
     p = Path(path)
     size = check_magic(p)
     with p.open("rb") as f:
-        rec = _read_complete(f, p)
+        rec = _read_complete(f, p, None if kinds is None else frozenset(title(k) for k in kinds))
         if rec is not None:
             return rec
         f.seek(0)

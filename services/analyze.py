@@ -13,6 +13,7 @@ from typing import TextIO
 
 import msgspec
 
+from recordings import analyze as analysis
 from recordings.analyze import Analysis, analyze, compare, compare_table, table, to_dict, truncation_line, write_csv
 from recordings.mcap_io import RecordingError, read_recording
 from services.errors import EXIT_DIFFER
@@ -35,7 +36,7 @@ def build_parser():
 
 def _load(path: str) -> Analysis:
     try:
-        return analyze(read_recording(path))
+        return analyze(read_recording(path, analysis.READS))
     except msgspec.DecodeError as e:
         raise RecordingError(f"{path}: a /truth message does not decode as plume.Truth ({e})") from None
 

@@ -88,6 +88,9 @@ def expected_participants(robots: int) -> set[str]:
 
 
 def read(out: Path) -> Recording:
+    """What the summary reads of the run's recording: the analysis's messages, the Stats and the Topology (the
+    counts of every topic come from the file's statistics)."""
+    from recordings.analyze import READS  # noqa: PLC0415
     from recordings.mcap_io import read_recording  # noqa: PLC0415
 
-    return read_recording(out)
+    return read_recording(out, (*READS, m.Stats, m.Topology))

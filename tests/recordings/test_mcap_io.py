@@ -12,7 +12,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.reader import SeekingReader
 from mcap.records import Chunk, Footer, Message
 from mcap.stream_reader import breakup_chunk
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 from recordings.mcap_io import BusSchemas, RecordingError, RecordingWriter, View, _Writer, read_recording, time_ns
 from schemas import messages as m
@@ -286,6 +286,43 @@ def test_the_chunk_reader_gives_what_the_mcap_reader_gives(tmp_path, compression
         expected = [(c.topic, s.name, msg.log_time, msg.data)
                     for s, c, msg in reader.iter_messages(log_time_order=False)]
     assert read_recording(p).messages == expected
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.NONE])
+def test_reading_some_kinds_gives_their_messages_and_every_topics_count(tmp_path, compression):
+    """`read_recording(p, kinds)` jumps through the message indexes to the kinds asked for: the same messages, in
+    the same order, as the whole file filtered by mcap's own reader; the counts are those of the whole file."""
+    p = tmp_path / "run.mcap"
+    write_run(p, steps=300, n=4, chunk_size=8 * 1024, compression=compression)
+    with p.open("rb") as f:
+        everything = [(c.topic, s.name, msg.log_time, msg.data)
+                      for s, c, msg in SeekingReader(f).iter_messages(log_time_order=False)]
+    some = read_recording(p, [Truth])
+    assert some.messages == [t for t in everything if t[1] == "plume.Truth"] and len(some.messages) == 300
+    assert some.topics == read_recording(p).topics == {K("truth"): 300, **{K("cmd", i=i): 300 for i in range(4)}}
+    assert some.lost_messages == 0
+    assert read_recording(p, [Command]).messages == [t for t in everything if t[1] == "plume.Command"]
+
+
+def test_a_file_without_message_indexes_is_read_whole_for_some_kinds(tmp_path):
+    """A writer may leave the message indexes out: the kinds asked for are then found by reading every chunk."""
+    p = tmp_path / "noindex.mcap"
+    with p.open("wb") as f:
+        w = Writer(f, chunk_size=4096, index_types=IndexType.CHUNK)  # chunk indexes, no message indexes
+        w.start()
+        ids = {kind: w.register_channel(topic, "json", w.register_schema(f"plume.{kind.__name__}", "jsonschema",
+                                                                         schema_bytes(kind)))
+               for topic, kind in ((K("truth"), Truth), (K("cmd", i=0), Command))}
+        for k in range(100):
+            w.add_message(ids[Truth], log_time=k, data=encode(truth(k)), publish_time=k)
+            w.add_message(ids[Command], log_time=k, data=encode(command(k, 0)), publish_time=k)
+        w.add_metadata("run", RUN)
+        w.finish()
+    with p.open("rb") as f:
+        assert all(not c.message_index_offsets for c in SeekingReader(f).get_summary().chunk_indexes)
+    rec = read_recording(p, [Truth])
+    assert [d for _, d in rec.raw(K("truth"))] == [encode(truth(k)) for k in range(100)]
+    assert rec.topics == {K("truth"): 100, K("cmd", i=0): 100}
 
 
 def test_messages_outside_chunks_are_read_by_the_mcap_reader(tmp_path):
