@@ -245,6 +245,18 @@ def batch_scheduling() -> bool:
     return True
 
 
+AFFINITY_ENV = "PLUME_AFFINITY"  # "spread" (the default) or "inherit": robots stay where the kernel puts them
+
+
+def affinity() -> str:
+    """How plume-up's launcher places its robots: "spread", each on one CPU dealt round the CPUs it may use
+    (`services.coordinator.launcher.cpu_of`), or "inherit", free to move like any process."""
+    how = os.environ.get(AFFINITY_ENV, "spread")
+    if how not in ("spread", "inherit"):
+        raise UsageError(f"{AFFINITY_ENV}={how!r}: spread (the default) or inherit")
+    return how
+
+
 def guarded(run: Callable[[], int]) -> int:
     """Run a command's body: user errors -> one line + exit 2; Ctrl-C -> exit 130. The command runs under
     SCHED_BATCH (`batch_scheduling`); at exit the process skips its final garbage collection

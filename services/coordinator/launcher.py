@@ -46,6 +46,28 @@ def _title(args: list[str]) -> None:
     setproctitle.setproctitle(" ".join(["plume-agent", *ident]))
 
 
+def cpu_of(robot: int, cpus: list[int]) -> int:
+    """The CPU robot `robot` (1-based) runs on: the team dealt round the CPUs it may use, in order."""
+    return cpus[(robot - 1) % len(cpus)]
+
+
+def _pin(name: str) -> None:
+    """Keep a robot, every thread of it, on one CPU (`cpu_of`), unless PLUME_AFFINITY=inherit.
+
+    A robot's step is a handful of hand-offs between its own threads (zenoh's RX thread, its Python thread,
+    zenoh's TX thread): on one CPU each is a wake-up on a warm cache; spread by the kernel over both CPUs of
+    this machine, each was a cross-CPU wake-up on a cold one, and robots moved between CPUs. Dealt round the
+    CPUs, `plume-up --robots 30 --duration 15` took 20.3-21.0 s against 21.9-23.3 s (three alternating pairs;
+    README, "Speed"). The other processes are left to the kernel, which balances them around the robots."""
+    from services.cli import affinity  # noqa: PLC0415 (imported already, with the robot's code)
+
+    if affinity() == "inherit" or not hasattr(os, "sched_setaffinity"):
+        return
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) > 1 and name.startswith("robot-") and name[6:].isdigit():
+        os.sched_setaffinity(0, {cpu_of(int(name[6:]), cpus)})
+
+
 def _child(req: dict, keep_out: list[int]) -> None:
     """In the forked process: become robot `req["name"]` (never returns)."""
     code = 1
@@ -65,6 +87,7 @@ def _child(req: dict, keep_out: list[int]) -> None:
         os.close(log)
         os.environ["PLUME_PARENT_PID"] = str(os.getppid())  # its parent is this launcher (services.node watches it)
         _title(req["args"])
+        _pin(req["name"])
         from services.agent.cli import main  # noqa: PLC0415 (imported already: a dict lookup)
 
         code = main(req["args"])

@@ -133,6 +133,12 @@ def test_children_leave_when_plume_up_is_killed(tmp_path):
         time.sleep(0.5)
         kids = processes_started_by(p.pid)
         assert len(kids) == 6  # recorder, coordinator, environment, the robots' launcher, 2 robots
+        cpus = sorted(os.sched_getaffinity(0))
+        robots = {int(title.split()[-1]): pid for pid in kids
+                  if (title := Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode().strip())
+                  .startswith("plume-agent --id")}
+        if len(cpus) > 1:  # each robot on a CPU of its own, dealt round (services.coordinator.launcher._pin)
+            assert {i: os.sched_getaffinity(pid) for i, pid in robots.items()} == {1: {cpus[0]}, 2: {cpus[1]}}
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
         end = time.monotonic() + 15
@@ -157,6 +163,22 @@ def test_bad_command_line_is_one_line_and_exit_2(args, says):
     r = subprocess.run([*UP, *args], capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 2
     assert says in r.stderr and r.stderr.strip().count("\n") == 0 and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize(("var", "says"), [("PLUME_AFFINITY", "spread (the default) or inherit"),
+                                           ("PLUME_SCHEDULER", "batch (the default) or inherit")])
+def test_a_bad_placement_variable_is_one_line_and_exit_2(tmp_path, var, says):
+    r = subprocess.run([*UP, "--robots", "2", "--out", str(tmp_path / "x.mcap")], capture_output=True, text=True,
+                       timeout=60, check=False, env={**os.environ, var: "fastest"})
+    assert (r.returncode, r.stderr.strip()) == (2, f"error: {var}='fastest': {says}")
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_robots_are_dealt_round_the_cpus_in_order():
+    from services.coordinator.launcher import cpu_of
+
+    assert [cpu_of(i, [0, 1]) for i in range(1, 6)] == [0, 1, 0, 1, 0]
+    assert [cpu_of(i, [2, 5, 7]) for i in range(1, 5)] == [2, 5, 7, 2]  # the CPUs it may use, not 0..n-1
 
 
 def test_port_in_use_is_refused(tmp_path):
