@@ -250,7 +250,24 @@ class ViewBuilder:
 
     def _trail(self, rid: int, step: int) -> list[tuple[float, float]]:
         """Robot `rid`'s path up to `step`: a point every `trail_every` steps back from `step` over the last
-        `trail_steps`, and the oldest point of that window (where the robot started, early in a run)."""
+        `trail_steps`, and the oldest point of that window (where the robot started, early in a run).
+
+        The path holds one point per step, so the points are picked by index (`_trail_scan`, which looks at
+        every point, is the reference; it also takes a path with a step missing)."""
+        path = self._path.get(rid)
+        if not path:
+            return []
+        first, last = path[0][0], path[-1][0]
+        if last - first != len(path) - 1:
+            return self._trail_scan(rid, step)
+        lo, hi, every = max(step - self.trail_steps, first), min(step, last), self.trail_every
+        if lo > hi:
+            return []
+        top = step - -(-(step - hi) // every) * every  # the newest step <= hi that is a multiple of `every` back
+        picked = range(top, lo, -every)
+        return [path[lo - first][1:], *(path[s - first][1:] for s in reversed(picked))]
+
+    def _trail_scan(self, rid: int, step: int) -> list[tuple[float, float]]:
         lo, every, out = step - self.trail_steps, self.trail_every, []
         for s, x, y in self._path.get(rid, ()):
             if lo <= s <= step and (not out or (step - s) % every == 0):

@@ -93,9 +93,10 @@ class Progress:
 def members_of(sc: Scenario, specs: dict[str, Spec], ids: Iterable[int]) -> list[m.Member]:
     """What each participant would say in its Hello (the in-process run has the same roster)."""
     out = [m.Member(name="env"), m.Member(name="coordinator")]
+    schemas: dict[str, tuple[dict, dict]] = {}  # made once per controller, not once per robot
     for i in ids:
         spec = specs[sc.robots.controller_of(i)]
-        pay, tel = spec.schemas()
+        pay, tel = schemas.get(spec.name) or schemas.setdefault(spec.name, spec.schemas())
         out.append(m.Member(name=f"robot-{i}", controller=spec.name, payload_kind=spec.payload_kind,
                             payload_schema=pay, telemetry_schema=tel))
     return out

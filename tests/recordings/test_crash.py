@@ -136,7 +136,7 @@ def test_a_backlog_is_taken_in_batches_and_the_flush_is_looked_at_between_them(t
                         lambda now: (looked.append(sum(obs.writer.counts.values())), flush_if_due(now)))
     code = recorder._record(node, K, rec, Reporter(node, K, "recorder"), recorder.Ending({"x"}, 0), "test.mcap")
     assert code == 0 and not node.events
-    assert looked == list(range(7, 42, 7)) + [42], looked
+    assert looked == [*range(7, 42, 7), 42], looked
     obs.finish()
     assert [(t, d) for t, _, _, d in read_recording(tmp_path / "rec.mcap")] == run
 

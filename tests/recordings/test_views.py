@@ -243,6 +243,27 @@ def test_robots_scene_waits_for_the_step_commands_or_the_next_step():
     assert vb.finish() == []
 
 
+@pytest.mark.parametrize(("trail_steps", "every"), [(100, 20), (7, 3), (5, 1), (10, 10), (3, 7)])
+def test_a_trail_picks_the_points_the_scan_of_the_whole_path_picks(trail_steps, every):
+    """`_trail` picks its points by index; `_trail_scan`, which looks at every point, is the reference: at every
+    step of a run's paths, from the start (a path shorter than the trail), past a replayed step (the path starts
+    again) and past a step one robot missed (the indices no longer hold: the scan is used)."""
+    vb = views.ViewBuilder(robots_every=10**6, trail_steps=trail_steps, trail_every=every)
+    steps = [*range(0, 160), *range(40, 300)]  # a replay from step 40
+    compared = 0
+    for k in steps:
+        ids = [1, 2] if k != 250 else [1]  # robot 2 missing from one step's Truth
+        vb.feed(m.Truth(step=k, t=2 + 0.01 * k, ids=ids, x=[m.Vec2(0.1 * k, -0.2 * i * k) for i in ids],
+                        theta=[0.0] * len(ids), c=[0.1] * len(ids), c0=0.1))
+        for rid in (1, 2):
+            for at in (k - 3, k, k + 2):
+                assert vb._trail(rid, at) == vb._trail_scan(rid, at)
+                compared += bool(vb._trail(rid, at))
+    assert compared > 1000
+    # every `every` steps back over the window, and its oldest point when that is not one of them
+    assert len(vb._trail(1, 299)) == trail_steps // every + 1 + (trail_steps % every > 0)
+
+
 def test_a_lost_robot_is_deleted():
     vb = views.ViewBuilder(robots_every=1)
     vb.feed(m.Start(0, 2.0, m.PROTOCOL, [m.Member("robot-1", "paper"), m.Member("robot-2", "mine")]))
