@@ -157,15 +157,19 @@ class Collector:
         return Recording(None, list(self.messages), list(self.meta))
 
 
+NICE = 19  # the writer child's niceness (`_serve`)
+
+
 class InChildProcess:
-    """An observer (the MCAP writer) run in a child process forked from this one, so that writing, compressing
-    and the views take the second core while the run goes on: it gets the messages' bytes in batches over a pipe
-    with their times, and decodes only what the views read (a team's sensors and neighbour messages, three in
-    four, stay bytes). The file holds what the observer would write in this process: the same messages, metadata
-    and attachments (a test). If the child fails (a disk error), the next batch sent or `finish` raises OSError
-    with its error, once; if this process dies, the child sees the pipe close and finishes the file with what it
-    has. A Ctrl-C never cuts a batch in half nor has it sent twice: it waits while one is sent, so `finish` after
-    it closes the file with everything handed over, once."""
+    """An observer (the MCAP writer) run in a child process forked from this one, so that writing, compressing and the
+    views take the second core while the run goes on, at the lowest priority (`NICE`: the run's thread and its field
+    thread come first, the writer takes what they leave; it may lag, not lose): it gets the messages' bytes in
+    batches over a pipe with their times, and decodes only what the views read (a team's sensors and neighbour
+    messages, three in four, stay bytes). The file holds what the observer would write in this process: the same
+    messages, metadata and attachments (a test). If the child fails (a disk error), the next batch sent or `finish`
+    raises OSError with its error, once; if this process dies, the child sees the pipe close and finishes the file
+    with what it has. A Ctrl-C never cuts a batch in half nor has it sent twice: it waits while one is sent, so
+    `finish` after it closes the file with everything handed over, once."""
 
     BATCH = 512  # messages per send (a 30-robot step is about 120)
 
@@ -262,7 +266,8 @@ def _sigint_deferred():
 def _serve(observer: McapObserver, conn, parents_end) -> None:
     """The child: feed `observer` what comes on `conn` until the end (or the parent is gone: then finish)."""
     parents_end.close()  # else the pipe never closes when the parent dies
-
+    with contextlib.suppress(OSError):  # the lowest priority: the run's thread and its field thread come first; the
+        os.nice(NICE - os.nice(0))      # writer takes what they leave (plume-sim 2.52-2.66 s -> 2.39-2.52 s here)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the run's to handle: it then finishes the file
     ended = False
     try:

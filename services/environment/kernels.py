@@ -20,10 +20,13 @@ does, on the same operands in the same order, and there is no fastmath (so no fu
 results are equal bit for bit.
 
 Why so few functions: numba compiles each jitted function on its own and then re-optimises, in every caller, the
-code of every function it calls. Row loops split into helper functions, and a jitted driver looping over the
-stages, made the cold compile twice as long; the stages are therefore looped over in Python (a few microseconds
-per call) and `stage` is one function. The explicit signatures compile each kernel once, at import (or load it
-from numba's cache, next to this file), and keep a literal argument from adding a second specialisation.
+code of every function it calls. Row loops split into helper functions made the cold compile twice as long, so
+`stage` is one function. `tick`, the driver looping over a tick's stages, costs such a second compile of `stage`
+(about 3.5 s, once per installation): it is there for a thread that advances the field while another runs Python
+(`plume-sim`): every return from a kernel takes the GIL back, and each take waited for the other thread's
+switch interval; with one call a tick, plume-sim's thread waited 0.48 s for its field thread in a run instead
+of 0.63 s. The explicit signatures compile each kernel once, at import (or load it from numba's cache, next to
+this file), and keep a literal argument from adding a second specialisation.
 """
 
 from __future__ import annotations
@@ -121,6 +124,21 @@ def stage(src, dst, upx, umx, upy, umy, kx, ky, mask, source_c, fac, inv_s, keep
                 w = out[i] * inv_s + (row[i] + r[i] * fac) * keep
                 out[i] = source_c if m[i] else w
         h_lo, h_hi, fy_lo, fy_hi = h_hi, h_lo, fy_hi, fy_lo
+
+
+@numba.njit(types.void(_F2, _F2, _F2, _F2, _F2, _F2, _F2, _F, _F, _B2, _F, _F, _F, _F, _I, _I, _F2), cache=True,
+            nogil=True)
+def tick(out, w0, w1, upx, umx, upy, umy, kx, ky, mask, source_c, fac, inv_s, keep, n, s, scratch):
+    """A whole tick in place on `out`: n sub-steps of s stages (`transport.Transport._step_kernel` spells the same
+    loop in Python), stage i of a sub-step reading w_{i-1} and writing w_i into `w0` or `w1`, the last combining
+    into `out`. One call, so a thread advancing the field takes the GIL once a tick, not once a stage."""
+    for _ in range(n):
+        src = out
+        for i in range(s - 1):
+            dst = w0 if i % 2 == 0 else w1
+            stage(src, dst, upx, umx, upy, umy, kx, ky, mask, source_c, fac, inv_s, keep, 1, scratch)
+            src = dst
+        stage(src, out, upx, umx, upy, umy, kx, ky, mask, source_c, fac, inv_s, keep, 2, scratch)
 
 
 # -- the sensors (services.environment.sensors.FieldSampler.sample) ---------------------------------------------

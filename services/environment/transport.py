@@ -324,18 +324,11 @@ class Transport:
         return out
 
     def _step_kernel(self, out: np.ndarray, flow: _Flow, dt: float, n: int, s: int) -> np.ndarray:
-        """`step` (n >= 1) by the fused kernel, in place on `out`: stage i of each sub-step reads w_{i-1} and
+        """`step` (n >= 1) by `kernels.tick`, in place on `out`: stage i of each sub-step reads w_{i-1} and
         writes w_i into the other work array; the last stage combines straight into `out`.
 
         The factors are the numpy loop's Python floats: ``a * (1 / s)`` and ``a / s`` differ in the last bit.
         """
-        stage, w = self._kernels.stage, (self._w, self._wb)
-        args = (*flow.kernel_parts, self._kx, self._ky, self.source_mask, float(self.plume.source_c),
-                dt / (n * (s - 1)), 1.0 / s, (s - 1) / s)
-        for _ in range(n):
-            src = out
-            for i in range(s - 1):
-                stage(src, w[i % 2], *args, 1, self._scratch)
-                src = w[i % 2]
-            stage(src, out, *args, 2, self._scratch)
+        self._kernels.tick(out, self._w, self._wb, *flow.kernel_parts, self._kx, self._ky, self.source_mask,
+                           float(self.plume.source_c), dt / (n * (s - 1)), 1.0 / s, (s - 1) / s, n, s, self._scratch)
         return out

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import signal
 import time
+from pathlib import Path
 
 import pytest
 
@@ -117,3 +118,18 @@ def test_a_ctrl_c_during_a_send_neither_cuts_nor_repeats_the_batch(tmp_path):
     rec = read_recording(out)
     steps = [t.step for t, _ in rec.truth_raw()]
     assert not rec.truncated and steps == list(range(len(steps))) and len(steps) > 1
+
+
+def test_the_writer_child_runs_at_the_lowest_priority(tmp_path):
+    """The run's own threads come first; the writer takes what they leave of the CPUs."""
+    from recordings.observers import NICE
+
+    w = InChildProcess(McapObserver(tmp_path / "nice.mcap", producer="plume-sim"))
+    stat = Path(f"/proc/{w._proc.pid}/stat")
+    deadline = time.monotonic() + 10
+    while (nice := int(stat.read_text().rsplit(")", 1)[1].split()[16])) != NICE and time.monotonic() < deadline:
+        time.sleep(0.01)
+    w.start(_short())
+    w.finish("done", True)
+    assert nice == NICE and os.nice(0) != NICE  # the run's own process keeps its priority
+    assert not read_recording(tmp_path / "nice.mcap").truncated  # and it still finishes the file
