@@ -110,13 +110,13 @@ class Robot:
             return "NeighbourMsg"
         return {"clock/stop": "Stop", "clock/topology": "Topology", f"robot/{self.me}/in/sensors": "Sensors"}.get(tail)
 
-    def ask_join(self, hello: dict | None, timeout: float = 10.0) -> dict | None:
+    def ask_join(self, hello: dict, timeout: float = 10.0) -> dict | None:
         """One query on clock/join; the first reply decoded (None when nobody answered)."""
-        args = {} if hello is None else {"payload": json.dumps(hello), "encoding": "application/json;plume.Hello"}
+        args = {"payload": json.dumps(hello), "encoding": "application/json;plume.Hello"}
         for reply in self.z.get(self.key("clock/join"), timeout=timeout, **args):
             if reply.ok is None:
                 raise RunError(f"{self.name}: clock/join answered with an error: {reply.err.payload.to_string()}")
-            return decode(reply.ok.payload.to_bytes()) if hello is not None else {}
+            return decode(reply.ok.payload.to_bytes())
         return None
 
     def join(self) -> dict:
@@ -225,10 +225,11 @@ class Robot:
                 for old in [m for m in inbox if m[0] < nxt]:
                     del inbox[old]
                 nxt += 1
-        # Leaving: Stats, then one empty query on clock/join (its reply means the router has read all we sent).
+        # Leaving: Stats, then one query on flush (plume-up's router answers it: it has read all we sent).
         self.put(f"stats/{self.name}", {"source": self.name, "published": dict(self.published),
                                         "received": self.received, "dropped": self.dropped}, "Stats")
-        self.ask_join(None, timeout=10.0 if why != LOST else 1.0)  # closing the session then undeclares the rest
+        for _ in self.z.get(self.key("flush"), timeout=10.0 if why != LOST else 1.0):  # its one reply, or none
+            pass  # closing the session then undeclares the rest
         if code:
             print(f"{self.name}: the run stopped after {nxt} steps: {why}", file=sys.stderr)
         return code

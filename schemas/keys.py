@@ -53,6 +53,8 @@ TABLE: dict[str, Key] = {
     "rejected": Key("rejected", None, "recorder (derived)", "-", "payloads that were not a valid message"),
     "join": Key("clock/join", None, "coordinator (queryable)", "anyone joining",
                 "Hello in, Welcome (with the scenario) out"),
+    "flush": Key("flush", None, "plume-up (queryable, in its router's own session)", "every participant, last",
+                 "answered by the router itself: all the asker sent before has reached it"),
     "status": Key("env/status", None, "environment (queryable)", "coordinator",
                   "the step it collects and whose commands it waits for"),
     "alive": Key("alive/{role}", None, "every process (liveliness token)", "coordinator, everyone",

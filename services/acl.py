@@ -66,11 +66,12 @@ def grants(keys: Keys, name: str, robot_ids: Sequence[int]) -> Grants:
     ids = list(robot_ids)
     own = (keys("diagnostics"), keys("stats", name=name))  # every process: its diagnostics and its final Stats
     coordinator_token = (keys.alive(COORDINATOR),)  # anyone may watch the clock's token (fault handling)
-    join = (keys("join"),)  # to join the run, and to flush its last messages (a ping)
+    flush = (keys("flush"),)  # every process: the round trip through the router after its last message
+    join = (keys("join"), *flush)  # to join the run
     if name == COORDINATOR:
         return Grants(put=(keys("tick"), keys("start"), keys("topology"), keys("stop"), *own),
-                      receive=(keys.inbox("clock"), keys("stop")), query=(keys("status"),),
-                      serve=join, token=coordinator_token, watch=(keys.alive_all,))
+                      receive=(keys.inbox("clock"), keys("stop")), query=(keys("status"), *flush),
+                      serve=(keys("join"),), token=coordinator_token, watch=(keys.alive_all,))
     if name == ENV:
         return Grants(put=(keys("truth"), keys("field"), keys("flow"), keys("done"), keys.any("sensors"), *own),
                       receive=(keys.inbox("env"), keys("stop"), keys("topology")), query=join,

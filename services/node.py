@@ -126,12 +126,22 @@ class Reporter:
         """Wait for a query's round trip through the router: it travels behind everything this process sent, so
         once it is answered the router has read all of it. The Stats are a process's last message before its
         session closes, and every zenoh TCP link here ends with a reset, which throws away what the router has
-        not read yet (at the end of a 100-robot run the round trip took up to 3 s)."""
+        not read yet (at the end of a 100-robot run the round trip took up to 3 s).
+
+        The router answers it itself (`serve_flush`): it is the last to go. Asked of the coordinator instead, as
+        it was, a query that reached it while its session closed went unanswered until its timeout: at the end of
+        a 300-robot run, robots waited 30 s each. Without a plume-up router (a router of one's own) nobody
+        serves it, and the query ends at once."""
         t0 = time.monotonic()
-        key = self.keys("status") if self.source == "coordinator" else self.keys("join")
-        self.node.query(key, FLUSH_S)
+        self.node.query(self.keys("flush"), FLUSH_S)
         if (waited := time.monotonic() - t0) > FLUSH_S / 2:
             self.log.warning("the router took %.1f s to confirm this process's last messages", waited)
+
+
+def serve_flush(router: Node, keys: Keys) -> None:
+    """In the router's own session (plume-up's): answer `flush` with nothing, so that every participant's last
+    round trip (`Reporter.flush`) is answered by the process that lives longest, the router itself."""
+    router.serve(keys("flush"), lambda _q: b"")
 
 
 def join(node: Node, keys: Keys, hello: m.Hello, wait: float) -> m.Welcome:

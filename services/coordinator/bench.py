@@ -53,6 +53,7 @@ def full_run_rate(n: int, steps: int, scenario: str, workdir: Path, secure: bool
     from services import acl  # noqa: PLC0415
     from services.bus import free_port, open_router  # noqa: PLC0415
     from services.coordinator.supervise import Joined, router_limits, start_children, stop_children  # noqa: PLC0415
+    from services.node import serve_flush  # noqa: PLC0415
 
     base = load(scenario)
     sc = with_overrides(base, robots=n, t_end=base.clock.t_deploy + steps * base.clock.dt)
@@ -64,6 +65,7 @@ def full_run_rate(n: int, steps: int, scenario: str, workdir: Path, secure: bool
           open_router([endpoint], access.router + router_limits(n)) as node,
           open(out.with_suffix(".log"), "ab") as log):
         node.listen(keys.inbox("up"), keys.wake("up"))
+        serve_flush(node, keys)
         node.subscribe(keys("tick"))
         node.subscribe(keys("stop"))
         kids = start_children(sc, endpoint, keys.prefix, out, log, joined=Joined(node, keys))  # paced: 300 robots join

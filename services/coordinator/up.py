@@ -46,6 +46,7 @@ from services.coordinator.supervise import (
     stop_children,
 )
 from services.errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_LOST, EXIT_TERMINATED, UsageError
+from services.node import serve_flush
 from services.recorder.live import DEFAULT_PORT as FOXGLOVE_PORT
 
 JOIN_TIMEOUT_S = {"local": 120.0, "external": 300.0}  # the coordinator's wait for every participant ...
@@ -284,6 +285,7 @@ def up(a) -> int:
           _router(endpoint, access.router + router_limits(sc.robots.count)) as node,
           open(log_path, "ab") as log):
         node.listen(keys.inbox("up"), keys.wake("up"))
+        serve_flush(node, keys)  # every participant's last round trip: answered here, by the last to go
         for k in ("tick", "stop", "diagnostics"):
             node.subscribe(keys(k))
         joined = Joined(node, keys)

@@ -118,9 +118,12 @@ def test_tokens_queries_and_queryables():
     assert _may("robot-3", "liveliness_token", "ingress", K.alive("robot", 3))
     assert not _may("robot-3", "liveliness_token", "ingress", K.alive("robot", 5))
     assert not _may("robot-3", "liveliness_token", "ingress", K.alive("env"))
-    for user in ("env", "recorder", "robot-3"):  # they join (Hello -> Welcome with the scenario) and flush
+    for user in ("env", "recorder", "robot-3"):  # they join (Hello -> Welcome with the scenario)
         assert _may(user, "query", "ingress", K("join")) and _may(user, "reply", "egress", K("join"))
         assert not _may(user, "query", "ingress", K("status"))  # only the coordinator asks the environment
+    for user in ("env", "recorder", "robot-3", "coordinator"):  # every process's last round trip, to the router
+        assert _may(user, "query", "ingress", K("flush")) and _may(user, "reply", "egress", K("flush"))
+        assert not _may(user, "declare_queryable", "ingress", K("flush"))  # plume-up's router serves it
     assert _may("coordinator", "declare_queryable", "ingress", K("join"))
     assert _may("coordinator", "reply", "ingress", K("join"))
     assert _may("env", "declare_queryable", "ingress", K("status")) and _may("env", "reply", "ingress", K("status"))
