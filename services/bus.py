@@ -20,7 +20,6 @@ import contextlib
 import functools
 import json
 import math
-import os
 import socket
 import sys
 import threading
@@ -41,9 +40,12 @@ DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 BLOCK_BEFORE_CLOSE = ("transport/link/tx/queue/congestion_control/block/wait_before_close", "60000000")  # us
 INBOX_CAPACITY = 4096  # samples a process's inbox holds before zenoh waits for it (back-pressure, never loss)
 SCHEMA_PREFIX = "plume."
-# zenoh's runtimes (ZENOH_RUNTIME) of a client: one RX worker, not zenoh's two. A client reads one link, and with
-# two workers each sample woke both threads (tokio's work stealing): 4 to 8 % less CPU a 30-robot step
-# (`plume-bench bus --robots 30 --no-helics`, three alternating pairs). A router keeps zenoh's default.
+# zenoh's runtimes (ZENOH_RUNTIME) of a process whose one session is a client: one RX worker, not zenoh's two. It
+# reads one link, and with two workers each sample woke both threads (tokio's work stealing): 4 to 8 % less CPU a
+# 30-robot step (`plume-bench bus --robots 30 --no-helics`, three alternating pairs). Only for such a process (plume-up
+# gives it to the processes it starts, `services.coordinator.supervise`): the runtimes are the process's, and in one
+# that also hosts a router, a link held back (a full inbox) would hold the one worker, and the router's other links
+# with it.
 CLIENT_RUNTIME = "(rx: (worker_threads: 1))"
 
 
@@ -174,8 +176,6 @@ class Node:
 
     def __init__(self, params: BusParams) -> None:
         init_logging()  # RUST_LOG works in every process, not only the router's
-        if params.mode != "router":  # read when zenoh starts its runtimes, at a process's first session
-            os.environ.setdefault("ZENOH_RUNTIME", CLIENT_RUNTIME)
         try:
             self.session = zenoh.open(make_config(params))
         except zenoh.ZError as e:

@@ -23,6 +23,7 @@ import msgspec
 
 from schemas.keys import Keys
 from schemas.scenario import Scenario
+from services.bus import CLIENT_RUNTIME
 from services.coordinator.launcher import Forked, Launcher
 from services.errors import StartError
 
@@ -85,7 +86,8 @@ def start_children(sc: Scenario, endpoint: str, prefix: str, out: Path, log, ext
     def bus(name: str) -> list[str]:  # each process its own credentials (services.acl), or --insecure
         return ["--connect", endpoint, "--prefix", prefix, *acl.child_args(acl.credentials_dir(out), name)]
 
-    env = {**os.environ, **ONE_THREAD, "PYTHONUNBUFFERED": "1", "PLUME_PARENT_PID": str(os.getpid())}
+    env = {"ZENOH_RUNTIME": CLIENT_RUNTIME, **os.environ, **ONE_THREAD, "PYTHONUNBUFFERED": "1",
+           "PLUME_PARENT_PID": str(os.getpid())}  # (a ZENOH_RUNTIME of the user's wins)
     sc_file = out.with_suffix(".scenario.json")
     sc_file.write_bytes(msgspec.json.encode(sc))
     live = [] if foxglove_port is None else ["--foxglove-port", str(foxglove_port)]

@@ -18,6 +18,7 @@ import pytest
 
 from recordings.mcap_io import read_recording
 from schemas import scenario as scn
+from services.bus import CLIENT_RUNTIME
 from services.coordinator.sim import simulate
 from tests.conftest import kill_run, processes_started_by
 
@@ -139,6 +140,9 @@ def test_children_leave_when_plume_up_is_killed(tmp_path):
                   .startswith("plume-agent --id")}
         if len(cpus) > 1:  # each robot on a CPU of its own, dealt round (services.coordinator.launcher._pin)
             assert {i: os.sched_getaffinity(pid) for i, pid in robots.items()} == {1: {cpus[0]}, 2: {cpus[1]}}
+        runtime = f"ZENOH_RUNTIME={CLIENT_RUNTIME}".encode()  # one session each: one RX worker (services.bus)
+        assert all(runtime in Path(f"/proc/{pid}/environ").read_bytes().split(b"\0") for pid in kids)
+        assert os.environ.get("ZENOH_RUNTIME") != CLIENT_RUNTIME  # plume-up's router keeps zenoh's default
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
         end = time.monotonic() + 15

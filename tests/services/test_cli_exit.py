@@ -1,5 +1,5 @@
-"""What every command does around its body: it runs under SCHED_BATCH, its zenoh clients read with one RX worker,
-and it skips the interpreter's final garbage collection (its objects are frozen at exit, once)."""
+"""What every command does around its body: it runs under SCHED_BATCH, and it skips the interpreter's final garbage
+collection (its objects are frozen at exit, once)."""
 
 from __future__ import annotations
 
@@ -84,30 +84,3 @@ def test_a_command_given_a_bad_policy_says_so_in_one_line():
     r = subprocess.run([sys.executable, "-c", "import sys, services.cli as c; sys.exit(c.guarded(lambda: 0))"],
                        capture_output=True, text=True, env=env, timeout=60, check=False)
     assert (r.returncode, r.stderr.strip()) == (2, "error: PLUME_SCHEDULER='fast': batch (the default) or inherit")
-
-
-CLIENT_SCRIPT = """
-import os, sys
-from services.bus import CLIENT_RUNTIME, BusParams, Node, free_port, router_params
-port = free_port()
-with Node(router_params([f"tcp/127.0.0.1:{port}"])):
-    router_env = os.environ.get("ZENOH_RUNTIME")
-    if sys.argv[1] == "client":
-        with Node(BusParams(connect=(f"tcp/127.0.0.1:{port}",))):
-            pass
-print(router_env, os.environ.get("ZENOH_RUNTIME") == CLIENT_RUNTIME)
-"""
-
-
-GIVEN = "(rx: (worker_threads: 3))"
-
-
-@pytest.mark.parametrize(("role", "given", "want"), [("router", None, "None False"), ("client", None, "None True"),
-                                                     ("client", GIVEN, f"{GIVEN} False")])
-def test_a_client_reads_its_link_with_one_rx_worker_unless_told_otherwise(role, given, want):
-    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
-    if given is not None:
-        env["ZENOH_RUNTIME"] = given
-    r = subprocess.run([sys.executable, "-c", CLIENT_SCRIPT, role], capture_output=True, text=True, env=env,
-                       check=True, timeout=60)
-    assert r.stdout.split("\n")[0] == want
