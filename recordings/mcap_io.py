@@ -532,19 +532,22 @@ def _chunk_body(f: IO[bytes], index, unpack: Callable[[bytes, int], bytes]) -> b
 
 def _indexed_messages(f: IO[bytes], summary, kinds: frozenset[str]) \
         -> tuple[list[MessageTuple], dict[str, int], int] | None:
-    """(messages, count per topic of the whole file, messages missing) of the channels whose schema is in `kinds`,
+    """(messages, count per topic of the whole file, 0 messages missing) of the channels whose schema is in `kinds`,
     in file order, found through each chunk's message index: only those records are parsed (a 30-robot run's
     summary needs 1 message in 100). The counts come from the summary's statistics. None when the file is not
-    laid out so (a chunk without message indexes, an unknown compression): then the caller reads everything."""
+    laid out so (a chunk without message indexes, an unknown compression, a channel only inside a chunk, indexes
+    that disagree with the statistics): then the caller reads everything."""
     st = summary.statistics
     if st is None or not summary.chunk_indexes:
         return None
     names = {sid: sch.name for sid, sch in summary.schemas.items()}
     every = {cid: (ch.topic, names.get(ch.schema_id, "")) for cid, ch in summary.channels.items()}
     channels = {cid: ts for cid, ts in every.items() if ts[1] in kinds}
+    if any(cid not in every for cid, n in st.channel_message_counts.items() if n):
+        return None  # a channel defined only inside a chunk
     counts: dict[str, int] = {}
     for cid, n in st.channel_message_counts.items():
-        if cid in every and n:
+        if n:
             counts[every[cid][0]] = counts.get(every[cid][0], 0) + n
     decompress = _decompressors()
     head, msg = _RECORD_HEAD, _MESSAGE_HEAD
@@ -577,8 +580,9 @@ def _indexed_messages(f: IO[bytes], summary, kinds: frozenset[str]) \
                 return None
             topic, schema = channels[cid]
             out.append((topic, schema, log_time, body[pos + head.size + msg.size: pos + head.size + length]))
-    expected = sum(st.channel_message_counts.get(cid, 0) for cid in channels)
-    return out, counts, max(0, expected - len(out))
+    if len(out) != sum(st.channel_message_counts.get(cid, 0) for cid in channels):
+        return None  # the indexes and the statistics disagree: read it all, as `_chunked_messages` does
+    return out, counts, 0
 
 
 def _decompressors() -> dict[str, Callable[[bytes, int], bytes]]:

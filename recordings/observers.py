@@ -267,7 +267,7 @@ def _serve(observer: McapObserver, conn, parents_end) -> None:
     """The child: feed `observer` what comes on `conn` until the end (or the parent is gone: then finish)."""
     parents_end.close()  # else the pipe never closes when the parent dies
     with contextlib.suppress(OSError):  # the lowest priority: the run's thread and its field thread come first; the
-        os.nice(NICE - os.nice(0))      # writer takes what they leave (plume-sim 2.52-2.66 s -> 2.39-2.52 s here)
+        os.nice(NICE - os.nice(0))      # writer takes what they leave (plume-sim 3.40-3.58 s -> 3.38-3.42 s here)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the run's to handle: it then finishes the file
     ended = False
     try:

@@ -267,6 +267,7 @@ def guarded(run: Callable[[], int]) -> int:
     atexit.register(_skip_final_collection)
     try:
         batch_scheduling()
+        affinity()  # a bad PLUME_AFFINITY is one line here, not a failing robot
         return run()
     except (UsageError, scn.ScenarioError, ControllerError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -122,7 +122,7 @@ class Reporter:
         self.flush()
         return st
 
-    def flush(self) -> None:
+    def flush(self, via: str | None = None) -> None:
         """Wait for a query's round trip through the router: it travels behind everything this process sent, so
         once it is answered the router has read all of it. The Stats are a process's last message before its
         session closes, and every zenoh TCP link here ends with a reset, which throws away what the router has
@@ -131,9 +131,10 @@ class Reporter:
         The router answers it itself (`serve_flush`): it is the last to go. Asked of the coordinator instead, as
         it was, a query that reached it while its session closed went unanswered until its timeout: at the end of
         a 300-robot run, robots waited 30 s each. Without a plume-up router (a router of one's own) nobody
-        serves it, and the query ends at once."""
+        serves it, and the query ends at once. `via`: another queryable's key, whose answer shows that its
+        process has what this one sent (the recorder's Stop on a disk error must reach the coordinator)."""
         t0 = time.monotonic()
-        self.node.query(self.keys("flush"), FLUSH_S)
+        self.node.query(via or self.keys("flush"), FLUSH_S)
         if (waited := time.monotonic() - t0) > FLUSH_S / 2:
             self.log.warning("the router took %.1f s to confirm this process's last messages", waited)
 

@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import tempfile
@@ -18,7 +19,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.cli import Parser, guarded, positive_int, robot_counts
+from services.cli import SCHEDULER_ENV, Parser, guarded, positive_int, robot_counts
 from services.errors import UsageError
 
 
@@ -253,8 +254,11 @@ def versus(a: argparse.Namespace) -> int:
     worktree of an older commit with its own venv), run in turn so that drift on a shared machine hits both alike;
     each with its own warm flow cache, but cold30, which starts from an empty one."""
     ours = Path(sys.executable).parent
-    if hasattr(os, "SCHED_OTHER"):  # the commands start under a shell's policy, as the issue's check starts them
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # (not this command's SCHED_BATCH)
+    with contextlib.suppress(AttributeError, OSError):  # not on Linux: nothing to undo
+        if os.sched_getscheduler(0) == os.SCHED_BATCH and os.environ.get(SCHEDULER_ENV, "batch") == "batch":
+            # the commands start under a shell's policy, as the issue's check starts them, not under the
+            # SCHED_BATCH this command put itself under (`batch_scheduling`)
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     for d in (a.baseline, ours):
         if not (d / "plume-up").exists():
             raise UsageError(f"{d} holds no plume-up: give --baseline the bin directory of an installation")

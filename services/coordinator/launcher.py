@@ -59,9 +59,10 @@ def _pin(name: str) -> None:
     this machine, each was a cross-CPU wake-up on a cold one, and robots moved between CPUs. Dealt round the
     CPUs, `plume-up --robots 30 --duration 15` took 20.3-21.0 s against 21.9-23.3 s (three alternating pairs;
     README, "Speed"). The other processes are left to the kernel, which balances them around the robots."""
-    from services.cli import affinity  # noqa: PLC0415 (imported already, with the robot's code)
+    from services.cli import AFFINITY_ENV  # noqa: PLC0415 (imported already, with the robot's code)
 
-    if affinity() == "inherit" or not hasattr(os, "sched_setaffinity"):
+    # the command that started the launcher has checked the value (`services.cli.guarded`)
+    if os.environ.get(AFFINITY_ENV, "spread") != "spread" or not hasattr(os, "sched_setaffinity"):
         return
     cpus = sorted(os.sched_getaffinity(0))
     if len(cpus) > 1 and name.startswith("robot-") and name[6:].isdigit():

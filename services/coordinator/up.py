@@ -28,7 +28,6 @@ from schemas.scenario import Scenario, with_overrides
 from services.cli import (
     Parser,
     add_scenario_args,
-    affinity,
     default_out,
     guarded,
     positive_float,
@@ -252,7 +251,6 @@ def up(a) -> int:
     from services import acl  # noqa: PLC0415
     from services.coordinator.summary import complete, expected_participants, print_summary, read, summarise, to_json  # noqa: PLC0415
 
-    affinity()  # a bad PLUME_AFFINITY is one line here, not a failing robot
     name = a.scenario or ("paper-single" if a.robots == 1 else "paper-multi")
     sc = scenario_from_args(a, name)
     sc = with_overrides(sc, robots=a.robots, settings={"clock.real_time": a.real_time} if a.real_time else None)

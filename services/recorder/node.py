@@ -232,5 +232,6 @@ def _fail(node: Node, keys: Keys, rep: Reporter, rec: Recorder, reason: str) -> 
         rep.diag(rec.step, rec.t, "error", "recording failed", reason)
     node.put(keys("stop"), m.encode(m.Stop(step=rec.step, t=rec.t, reason=f"recorder: {reason}", ok=False)),
              m.schema_name(m.Stop))
-    rep.flush()  # the Stop must reach the coordinator before our token goes, or it sees only "the recorder was lost"
+    rep.flush(via=keys("join"))  # the Stop must reach the coordinator (its queryable's answer comes behind it)
+    # before our token goes, or it sees only "the recorder was lost"
     return EXIT_FAILED

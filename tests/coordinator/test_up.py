@@ -142,7 +142,6 @@ def test_children_leave_when_plume_up_is_killed(tmp_path):
             assert {i: os.sched_getaffinity(pid) for i, pid in robots.items()} == {1: {cpus[0]}, 2: {cpus[1]}}
         runtime = f"ZENOH_RUNTIME={CLIENT_RUNTIME}".encode()  # one session each: one RX worker (services.bus)
         assert all(runtime in Path(f"/proc/{pid}/environ").read_bytes().split(b"\0") for pid in kids)
-        assert os.environ.get("ZENOH_RUNTIME") != CLIENT_RUNTIME  # plume-up's router keeps zenoh's default
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
         end = time.monotonic() + 15

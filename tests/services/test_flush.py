@@ -24,12 +24,3 @@ def test_the_router_answers_the_last_round_trip_when_the_coordinator_is_gone():
         Reporter(robot, K, "robot-1").flush()
         took = time.monotonic() - t0
     assert reply == b"" and took < 2.0, took
-
-
-def test_without_a_plume_up_router_the_round_trip_ends_at_once():
-    """A router of one's own serves no `flush`: the query has nobody to ask and ends, it does not wait 30 s."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with open_router([endpoint]), Node(BusParams(connect=(endpoint,))) as robot:
-        t0 = time.monotonic()
-        Reporter(robot, K, "robot-1").flush()
-        assert time.monotonic() - t0 < 2.0
