@@ -76,6 +76,33 @@ def _as_points(points: np.ndarray) -> np.ndarray:
     return p
 
 
+_last_derived: tuple[Grid, FaceVelocity, tuple] | None = None
+
+
+def _derived(grid: Grid, vel: FaceVelocity) -> tuple:
+    """What a sampler reads besides the coefficients: the grid's constants and the velocity's arrays, kept while the
+    same `FaceVelocity` object comes back (a steady flow, every step: its arrays must not change in place), so that
+    a thread making a sampler each field step runs a few statements between its kernels, not twenty numpy calls
+    (each may wait for the GIL)."""
+    global _last_derived  # noqa: PLW0603 (one entry: the flow of the run)
+    last = _last_derived
+    if last is not None and last[0] is grid and last[1] is vel:
+        return last[2]
+    stride = grid.nx + 4
+    out = (stride,
+           np.arange(4)[:, None] * stride + np.arange(4),                 # (4, 4) flat offsets [y, x]
+           np.array([grid.x0, grid.y0], dtype=float), np.array([grid.x1, grid.y1], dtype=float),
+           np.array([1.0 / grid.hx, 1.0 / grid.hy]),
+           # velocity: u and v flattened into one array; per component (u, v) its offset, row stride, index hull
+           np.concatenate([np.ravel(vel.u), np.ravel(vel.v)]).astype(float, copy=False),
+           np.array([0, vel.u.size], dtype=np.intp), np.array([grid.nx + 1, grid.nx], dtype=np.intp),
+           np.array([[0.0, 0.5], [0.5, 0.0]]),                   # node (0, 0) of u is (x0, yc0), of v (xc0, y0)
+           np.array([[grid.nx, grid.ny - 1], [grid.nx - 1, grid.ny]], dtype=float))
+    out = (*out, out[-1].astype(np.intp) - 1)                    # last cell index of each bilinear grid
+    _last_derived = (grid, vel, out)
+    return out
+
+
 class FieldSampler:
     """Sensor readings of one snapshot (c, vel) at arbitrary points; coefficients computed once here.
 
@@ -110,18 +137,8 @@ class FieldSampler:
             coef[:, 1], coef[:, -2] = coef[:, 2], coef[:, -3]
             coef[:, 0], coef[:, -1] = coef[:, 3], coef[:, -4]
         self._coef = coef.ravel()
-        self._stride = grid.nx + 4
-        self._nodes = np.arange(4)[:, None] * self._stride + np.arange(4)    # (4, 4) flat offsets [y, x]
-        self._lo = np.array([grid.x0, grid.y0], dtype=float)
-        self._hi = np.array([grid.x1, grid.y1], dtype=float)
-        self._inv_h = np.array([1.0 / grid.hx, 1.0 / grid.hy])
-        # velocity: u and v flattened into one array; per component (u, v) its offset, row stride and index hull
-        self._uv = np.concatenate([np.ravel(vel.u), np.ravel(vel.v)]).astype(float, copy=False)
-        self._uv_offset = np.array([0, vel.u.size], dtype=np.intp)
-        self._uv_stride = np.array([grid.nx + 1, grid.nx], dtype=np.intp)
-        self._uv_shift = np.array([[0.0, 0.5], [0.5, 0.0]])        # node (0, 0) of u is (x0, yc0), of v (xc0, y0)
-        self._uv_hull = np.array([[grid.nx, grid.ny - 1], [grid.nx - 1, grid.ny]], dtype=float)
-        self._uv_last = self._uv_hull.astype(np.intp) - 1                 # last cell index of each bilinear grid
+        (self._stride, self._nodes, self._lo, self._hi, self._inv_h, self._uv, self._uv_offset, self._uv_stride,
+         self._uv_shift, self._uv_hull, self._uv_last) = _derived(grid, vel)
         self._kernel = _kernels().sample if backend == "numba" else None
 
     def _grid_units(self, points: np.ndarray) -> np.ndarray:

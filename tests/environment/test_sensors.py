@@ -221,3 +221,18 @@ def test_compiled_coefficients_read_nothing_but_the_field(rng):
     kernels.spline_coefficients(c, *fx, *fy, a)
     kernels.spline_coefficients(c, *fx, *fy, b)
     assert np.isfinite(a).all() and np.array_equal(a, b)
+
+
+def test_a_sampler_reads_each_flow_it_is_given(rng):
+    """What a sampler derives from the velocity is kept while the same flow comes back (a steady flow, every field
+    step), and made again for another: the readings are those of the flow each sampler was given."""
+    grid = paper_grid()
+    ux, uy = np.meshgrid(grid.xf, grid.yc)
+    vx, vy = np.meshgrid(grid.xc, grid.yf)
+    one = FaceVelocity(grid, 0.3 + 0.1 * ux, -0.4 + 0.1 * vy)
+    other = FaceVelocity(grid, -0.2 * uy, 0.05 * vx)
+    c = rng.random((grid.ny, grid.nx))
+    pts = np.column_stack([rng.uniform(0.05, 19.95, 50), rng.uniform(0.05, 9.95, 50)])
+    fresh = {id(v): FieldSampler(grid, c, v, backend="numpy").sample(pts).v for v in (one, other)}
+    for v in (one, one, other, one, other, other):  # hits and misses of the kept flow, in turn
+        assert np.array_equal(FieldSampler(grid, c, v).sample(pts).v, fresh[id(v)])
