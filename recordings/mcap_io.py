@@ -464,8 +464,8 @@ def _read_complete(f: IO[bytes], path: Path, kinds: frozenset[str] | None = None
     if kinds is not None and summary is not None and run.get("protocol") == str(m.PROTOCOL):
         picked = _indexed_messages(f, summary, kinds)
         if picked is not None:
-            msgs, counts, lost = picked
-            return Recording(path, msgs, meta, lost_messages=lost, attachments=files, counts=counts)
+            msgs, counts = picked
+            return Recording(path, msgs, meta, lost_messages=0, attachments=files, counts=counts)
     msgs = _chunked_messages(f, summary) if summary is not None else None
     if msgs is None:
         msgs = [(channel.topic, schema.name if schema else "", message.log_time, message.data)
@@ -531,8 +531,8 @@ def _chunk_body(f: IO[bytes], index, unpack: Callable[[bytes, int], bytes]) -> b
 
 
 def _indexed_messages(f: IO[bytes], summary, kinds: frozenset[str]) \
-        -> tuple[list[MessageTuple], dict[str, int], int] | None:
-    """(messages, count per topic of the whole file, 0 messages missing) of the channels whose schema is in `kinds`,
+        -> tuple[list[MessageTuple], dict[str, int]] | None:
+    """(messages, count per topic of the whole file) of the channels whose schema is in `kinds`,
     in file order, found through each chunk's message index: only those records are parsed (a 30-robot run's
     summary needs 1 message in 100). The counts come from the summary's statistics. None when the file is not
     laid out so (a chunk without message indexes, an unknown compression, a channel only inside a chunk, indexes
@@ -582,7 +582,7 @@ def _indexed_messages(f: IO[bytes], summary, kinds: frozenset[str]) \
             out.append((topic, schema, log_time, body[pos + head.size + msg.size: pos + head.size + length]))
     if len(out) != sum(st.channel_message_counts.get(cid, 0) for cid in channels):
         return None  # the indexes and the statistics disagree: read it all, as `_chunked_messages` does
-    return out, counts, 0
+    return out, counts
 
 
 def _decompressors() -> dict[str, Callable[[bytes, int], bytes]]:

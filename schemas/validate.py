@@ -8,6 +8,7 @@ about the robot whose key it came on.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import msgspec
@@ -25,24 +26,15 @@ class _Route(NamedTuple):
     sender: int | None  # {j}: the sender of a NeighbourMsg
 
 
-_routes: dict[tuple[str, str], _Route | None] = {}
-
-
+@functools.lru_cache(maxsize=65536)  # bounded: a flood of made-up keys must not grow it
 def _route(keys: Keys, key: str) -> _Route | None:
-    try:
-        return _routes[keys.prefix, key]
-    except KeyError:
-        pass
     hit = keys.match(key)
-    out = None
-    if hit is not None:
-        name, fields = hit
-        kind = TABLE[name].kind
-        i, j = fields.get("i"), fields.get("j")
-        out = _Route(kind, m.decoder(kind), None if i is None else int(i), None if j is None else int(j))
-    if len(_routes) < 1_000_000:  # a flood of made-up keys must not grow it without bound
-        _routes[keys.prefix, key] = out
-    return out
+    if hit is None:
+        return None
+    name, fields = hit
+    kind = TABLE[name].kind
+    i, j = fields.get("i"), fields.get("j")
+    return _Route(kind, m.decoder(kind), None if i is None else int(i), None if j is None else int(j))
 
 
 def decode(keys: Keys, key: str, data: bytes) -> tuple[msgspec.Struct | None, str | None]:
