@@ -9,7 +9,9 @@ first wire protocol (tuples for vectors) as far as the analysis needs them. Noth
 
 from __future__ import annotations
 
+import functools
 import importlib.util
+import itertools
 import os
 import struct
 from collections.abc import Callable, Iterable, Iterator
@@ -44,7 +46,7 @@ class _MessageIndex(MessageIndex):
     def write(self, stream) -> None:
         n = len(self.records)
         stream.write(struct.pack(f"<BQHI{2 * n}Q", 0x07, 6 + 16 * n, self.channel_id, 16 * n,
-                                 *(v for pair in self.records for v in pair)))
+                                 *itertools.chain.from_iterable(self.records)))
 
 
 class _Writer(Writer):
@@ -83,6 +85,43 @@ class _Writer(Writer):
         buf.write(data)
         if offset + self._HEAD.size + len(data) > self._Writer__chunk_size:
             self._Writer__finalize_chunk()
+
+    def add_messages(self, items: Iterable[tuple[int, int, bytes, int, int]]) -> None:
+        """`add_message` of each (channel id, log time, data, publish time, sequence) in turn: the same bytes, with
+        what every message looks up looked up once per chunk (the writer child's batches)."""
+        head, base, limit = self._HEAD.pack, self._BASE, self._Writer__chunk_size
+        stats = self._Writer__statistics
+        counts = stats.channel_message_counts
+        cb = None
+        for cid, log_time, data, publish_time, sequence in items:
+            if cb is None:
+                cb = self._Writer__chunk_builder
+                if cb is None:  # an unchunked writer: mcap's own path
+                    super().add_message(cid, log_time, data, publish_time, sequence)
+                    continue
+                indices, buf = cb.message_indices, cb.record_writer._buffer
+                write, tell = buf.write, buf.tell
+            if stats.message_count == 0 or log_time < stats.message_start_time:
+                stats.message_start_time = log_time
+            if log_time > stats.message_end_time:  # noqa: PLR1730
+                stats.message_end_time = log_time
+            counts[cid] += 1
+            stats.message_count += 1
+            if cb.num_messages == 0 or log_time < cb.message_start_time:
+                cb.message_start_time = log_time
+            if log_time > cb.message_end_time:  # noqa: PLR1730
+                cb.message_end_time = log_time
+            index = indices.get(cid)
+            if index is None:
+                index = indices[cid] = _MessageIndex(channel_id=cid, records=[])
+            offset = tell()
+            index.records.append((log_time, offset))
+            cb.num_messages += 1
+            write(head(0x05, base + len(data), cid, sequence, log_time, publish_time))
+            write(data)
+            if offset + base + 9 + len(data) > limit:
+                self._Writer__finalize_chunk()
+                cb = None  # a new chunk: its builder and buffer are looked up again
 
 
 class _Zstd:
@@ -185,6 +224,7 @@ class RecordingWriter:
         self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[str, tuple[int, str]] = {}  # topic -> (channel id, schema name)
         self._counts: dict[str, int] = {}
+        self._routes: dict[str, tuple[int, type]] = {}  # topic -> (channel id, the kind `add_many` last wrote on it)
         self._state = "new"
 
     def start(self, profile: str = "") -> RecordingWriter:
@@ -240,6 +280,27 @@ class RecordingWriter:
         self._writer.add_message(cid, log_time_ns, data,
                                  log_time_ns if publish_time_ns is None else publish_time_ns, sequence=seq)
         self._counts[topic] = seq + 1
+
+    def add_many(self, records: Iterable[tuple[str, type, bytes, int]],
+                 schema_of: Callable[[str, type], bytes] | None = None) -> None:
+        """`add` of each (topic, kind, data, log time) in turn, publish time = log time, a new topic's schema from
+        `schema_of(topic, kind)`: the same file, written with one call into mcap's Writer per run of known
+        topics (`_Writer.add_messages`)."""
+        self._check("a message")
+        routes, counts, run = self._routes, self._counts, []
+        for topic, kind, data, t_ns in records:
+            route = routes.get(topic)
+            if route is None or route[1] is not kind:  # a new topic, or another kind on it: `add` says which
+                self._writer.add_messages(run)  # a channel record goes in the chunk: the messages before it first
+                run = []
+                self.add(topic, kind, data, t_ns,
+                         schema=None if schema_of is None else functools.partial(schema_of, topic, kind))
+                routes[topic] = (self._channels[topic][0], kind)
+                continue
+            seq = counts[topic]
+            run.append((route[0], t_ns, data, t_ns, seq))
+            counts[topic] = seq + 1
+        self._writer.add_messages(run)
 
     def add_view(self, v: View) -> None:
         cid = self.channel(v.topic, v.schema_name, v.schema, schema_encoding=v.schema_encoding,

@@ -80,6 +80,31 @@ class McapObserver:
         """A message given as its bytes and its time `t` (None: it has none): decoded only if `reads(kind)`."""
         self.handle(key, kind, data, m.decoder(kind).decode(data) if self.reads(kind) else None, t=t)
 
+    def handle_batch(self, items: Sequence[tuple[str, type, bytes, float | None]]) -> None:
+        """`handle_bytes` of each (key, kind, data, t) in turn (the writer child's batches), the same file: the bus
+        messages go into mcap's Writer in runs (`RecordingWriter.add_many`), cut where a view comes out."""
+        views, run = self.views, []
+        for key, kind, data, t in items:
+            if kind is m.Start:  # it sets up the channels' schemas and the layout: `handle` does that
+                self._flush_run(run)
+                self.handle_bytes(key, kind, data, t)
+                continue
+            if t is not None and t != self._t:
+                self._t = t
+                self._t_ns = max(self._t_ns, time_ns(t))
+            run.append((key, kind, data, self._t_ns))
+            if views is not None and kind in ViewBuilder.KINDS:
+                out = views.feed(m.decoder(kind).decode(data))
+                if out:
+                    self._flush_run(run)
+                    self._views(out)
+        self._flush_run(run)
+
+    def _flush_run(self, run: list[tuple[str, type, bytes, int]]) -> None:
+        if run:
+            self.writer.add_many(run, self.schemas.of)
+            run.clear()
+
     def handle(self, key: str, kind: type, data: bytes, msg: msgspec.Struct | None,
                publish_time_ns: int | None = None, t: float | None = None) -> None:
         """A message: its bytes, and decoded (`msg`; None if not `reads(kind)`, its time then given as `t`)."""
@@ -157,13 +182,25 @@ class Collector:
         return Recording(None, list(self.messages), list(self.meta))
 
 
-NICE = 19  # the writer child's niceness (`_serve`)
+NICE = 19  # the writer child's niceness (`_lowest_priority`)
+
+
+def _lowest_priority() -> None:
+    """The writer child's priority: niceness 19 and, where there is one (Linux) and the run has the default policy
+    or SCHED_BATCH, SCHED_IDLE. The run's threads come first; the writer takes what they leave of the CPUs, and a
+    thread of the run that wakes takes the CPU from it at once (at niceness 19 under SCHED_BATCH it waited for the
+    writer's slice to end: plume-sim's field thread started a step 1.0-1.5 ms after it was handed one)."""
+    with contextlib.suppress(AttributeError, OSError):  # AttributeError: no such policy here
+        if os.sched_getscheduler(0) in (os.SCHED_OTHER, os.SCHED_BATCH):
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    with contextlib.suppress(OSError):
+        os.nice(NICE - os.nice(0))
 
 
 class InChildProcess:
     """An observer (the MCAP writer) run in a child process forked from this one, so that writing, compressing and the
-    views take the second core while the run goes on, at the lowest priority (`NICE`: the run's thread and its field
-    thread come first, the writer takes what they leave; it may lag, not lose): it gets the messages' bytes in
+    views take the second core while the run goes on, at the lowest priority (`_lowest_priority`: the run's thread and
+    its field thread come first, the writer takes what they leave; it may lag, not lose): it gets the messages' bytes in
     batches over a pipe with their times, and decodes only what the views read (a team's sensors and neighbour
     messages, three in four, stay bytes). The file holds what the observer would write in this process: the same
     messages, metadata and attachments (a test). If the child fails (a disk error), the next batch sent or `finish`
@@ -266,8 +303,7 @@ def _sigint_deferred():
 def _serve(observer: McapObserver, conn, parents_end) -> None:
     """The child: feed `observer` what comes on `conn` until the end (or the parent is gone: then finish)."""
     parents_end.close()  # else the pipe never closes when the parent dies
-    with contextlib.suppress(OSError):  # the lowest priority: the run's thread and its field thread come first; the
-        os.nice(NICE - os.nice(0))      # writer takes what they leave (plume-sim 3.40-3.58 s -> 3.38-3.42 s here)
+    _lowest_priority()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the run's to handle: it then finishes the file
     ended = False
     try:
@@ -283,8 +319,7 @@ def _serve(observer: McapObserver, conn, parents_end) -> None:
                 return
             item = pickle.loads(raw)
             if item[0] == "batch":
-                for key, kind, data, t in item[1]:
-                    observer.handle_bytes(key, kind, data, t)
+                observer.handle_batch(item[1])
             elif item[0] == "start":
                 observer.start(item[1], item[2])
             elif item[0] == "finish":

@@ -38,10 +38,14 @@ def test_the_child_writes_the_same_recording(tmp_path):
 
 
 class _FailsAfter(McapObserver):
-    def handle(self, key, kind, data, msg, publish_time_ns=None, t=None):
-        if kind.__name__ == "Command" and key.endswith("cmd/3"):
-            raise OSError(28, "No space left on device")
-        super().handle(key, kind, data, msg, publish_time_ns, t)
+    """Writes what comes before robot 3's first command, then fails as a full disk would."""
+
+    def handle_batch(self, items):
+        for n, (key, *_) in enumerate(items):
+            if key.endswith("cmd/3"):
+                super().handle_batch(items[:n])
+                raise OSError(28, "No space left on device")
+        super().handle_batch(items)
 
 
 def test_a_failing_child_is_an_error_in_the_run_and_what_it_wrote_stays(tmp_path):
@@ -121,7 +125,8 @@ def test_a_ctrl_c_during_a_send_neither_cuts_nor_repeats_the_batch(tmp_path):
 
 
 def test_the_writer_child_runs_at_the_lowest_priority(tmp_path):
-    """The run's own threads come first; the writer takes what they leave of the CPUs."""
+    """The run's own threads come first; the writer takes what they leave of the CPUs: niceness 19 and, on Linux,
+    SCHED_IDLE, so that a thread of the run that wakes takes the CPU from it at once."""
     from recordings.observers import NICE
 
     w = InChildProcess(McapObserver(tmp_path / "nice.mcap", producer="plume-sim"))
@@ -129,7 +134,10 @@ def test_the_writer_child_runs_at_the_lowest_priority(tmp_path):
     deadline = time.monotonic() + 10
     while (nice := int(stat.read_text().rsplit(")", 1)[1].split()[16])) != NICE and time.monotonic() < deadline:
         time.sleep(0.01)
+    policy = os.sched_getscheduler(w._proc.pid) if hasattr(os, "SCHED_IDLE") else None
     w.start(_short())
     w.finish("done", True)
     assert nice == NICE and os.nice(0) != NICE  # the run's own process keeps its priority
+    if policy is not None:
+        assert policy == os.SCHED_IDLE and os.sched_getscheduler(0) != os.SCHED_IDLE
     assert not read_recording(tmp_path / "nice.mcap").truncated  # and it still finishes the file
