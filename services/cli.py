@@ -242,6 +242,27 @@ def batch_scheduling() -> bool:
         os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
     except OSError:  # a sandbox that forbids it: run as we are
         return False
+    global _batched  # noqa: PLW0603 (the process's one policy decision)
+    _batched = True
+    return True
+
+
+_batched = False  # whether `batch_scheduling` put this process under SCHED_BATCH
+
+
+def prompt_scheduling() -> bool:
+    """Put this thread back under the default policy, if `batch_scheduling` put the process under SCHED_BATCH: for a
+    thread the run waits for, which must take a CPU as soon as it is woken. Under SCHED_BATCH it waits for the
+    running thread's slice to end (plume-sim's field thread: 1.0-1.5 ms a step, with the writer child on the
+    other CPU). A policy the user chose is kept. True when the policy was changed."""
+    if not _batched:
+        return False
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_BATCH:
+            return False
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        return False
     return True
 
 

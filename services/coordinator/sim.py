@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import contextlib
 import sys
+import threading
 import time
 from collections.abc import Iterable, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -33,7 +33,7 @@ from schemas.keys import Keys
 from schemas.scenario import Scenario, with_overrides
 from services.agent.controller import ControllerError, Spec
 from services.agent.robot import ControllerFailed, make_robots
-from services.cli import Parser, add_scenario_args, default_out, guarded, scenario_from_args
+from services.cli import Parser, add_scenario_args, default_out, guarded, prompt_scheduling, scenario_from_args
 from services.environment.world import World
 from services.errors import EXIT_FAILED, UsageError
 
@@ -90,6 +90,54 @@ class Progress:
             self._bar.close()
 
 
+class _FieldThread:
+    """`world.advance()` on a thread of its own, one step at a time: `start` hands it a step, `wait` returns when
+    it is done (at once if none was started) and raises what it raised. Two locks pass the turn: the run's thread
+    releases one and takes the other, where an executor has it make a future and a work item, queue them and
+    wait on a condition."""
+
+    def __init__(self, world: World) -> None:
+        self._world, self._error = world, None
+        self._go, self._done = threading.Lock(), threading.Lock()
+        self._go.acquire()
+        self._done.acquire()
+        self._busy = self._closing = False
+        self._thread = threading.Thread(target=self._run, name="plume-field", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        prompt_scheduling()  # the run's thread waits for this one: it takes a CPU when it is handed a step
+        while True:
+            self._go.acquire()
+            if self._closing:
+                return
+            try:
+                self._world.advance()
+            except BaseException as e:  # handed to the run's thread, which raises it
+                self._error = e
+            self._done.release()
+
+    def start(self) -> None:
+        self._busy = True
+        self._go.release()
+
+    def wait(self) -> None:
+        if self._busy:
+            self._done.acquire()
+            self._busy = False
+            if self._error is not None:
+                error, self._error = self._error, None
+                raise error
+
+    def close(self) -> None:
+        """Wait for the step in hand, then end the thread."""
+        with contextlib.suppress(BaseException):
+            self.wait()
+        self._closing = True
+        self._go.release()
+        self._thread.join()
+
+
 def members_of(sc: Scenario, specs: dict[str, Spec], ids: Iterable[int]) -> list[m.Member]:
     """What each participant would say in its Hello (the in-process run has the same roster)."""
     out = [m.Member(name="env"), m.Member(name="coordinator")]
@@ -124,18 +172,14 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
     for o in watchers:
         o.start(sc, members)
     counted = [0]
-    known: dict[tuple, str] = {}
-
-    def key_of(row: str, i: int, j: int | None = None) -> str:  # the same few keys every step: spelled once
-        try:
-            return known[row, i, j]
-        except KeyError:
-            known[row, i, j] = key = keys(row, i=i) if j is None else keys(row, i=i, j=j)
-            return key
+    encode, decoders = m.encode, {kind: m.decoder(kind) for kind in m.ALL}
+    sensors_key = {i: keys("sensors", i=i) for i in world.ids}  # the same few keys every step: spelled once
+    cmd_key = {i: keys("cmd", i=i) for i in world.ids}
+    neighbour_key: dict[tuple[int, int], str] = {}
 
     def put(key: str, kind: type, msg: msgspec.Struct) -> msgspec.Struct:
-        data = m.encode(msg)
-        back = m.decoder(kind).decode(data)
+        data = encode(msg)
+        back = decoders[kind].decode(data)
         counted[0] += 1
         for o in watchers:
             o.handle(key, kind, data, back)
@@ -144,36 +188,40 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
     put(keys("start"), m.Start, m.Start(step=0, t=world.step_time(0), protocol=m.PROTOCOL, members=members))
     steps, k, ok, reason = sc.clock.steps, 0, True, "all steps done"
     inbox: dict[int, dict[int, m.NeighbourMsg]] = {i: {} for i in world.ids}
-    # the field does not depend on the robots: step k -> k + 1 of the field runs on a thread (its kernel drops
+    # the field does not depend on the robots: step k -> k + 1 of the field runs on a thread (its kernels drop
     # the GIL) while the robots compute step k; it is joined before the field is read again
-    field_thread = ThreadPoolExecutor(1, thread_name_prefix="plume-field")
-    advancing: Future | None = None
-    # between its kernels the field thread takes the GIL for microseconds, a dozen times a step: at CPython's
+    field = _FieldThread(world)
+    # between its kernels the field thread takes the GIL for microseconds, a few times a step: at CPython's
     # 5 ms switch interval it waits each time for the robots' Python to give the GIL up, and the loop ran no
     # faster than with the field advanced in line; at 50 us it overlaps the robots as meant
     interval = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
         for k in range(steps + 1):
-            if advancing is not None:
-                advancing.result()
+            field.wait()
             truth, sensors = world.observe(k)
+            # what reads the field of step k is made before the thread moves it on
+            snapshots = [*([(keys("field"), m.FieldSnapshot, world.snapshot(k))]
+                           if world.field_due(k) or k == steps else []),
+                         *([(keys("flow"), m.FlowSnapshot, world.flow_snapshot(k))] if world.flow_due(k) else [])]
+            if k < steps:
+                field.start()
             put(keys("truth"), m.Truth, truth)
-            if world.field_due(k) or k == steps:
-                put(keys("field"), m.FieldSnapshot, world.snapshot(k))
-            if world.flow_due(k):
-                put(keys("flow"), m.FlowSnapshot, world.flow_snapshot(k))
+            for key, kind, msg in snapshots:
+                put(key, kind, msg)
             if k == steps:
                 break
-            advancing = field_thread.submit(world.advance)
             nxt: dict[int, dict[int, m.NeighbourMsg]] = {i: {} for i in world.ids}
             cmds = []
             for reading in sensors:
-                s = put(key_of("sensors", reading.id), m.Sensors, reading)
+                s = put(sensors_key[reading.id], m.Sensors, reading)
                 cmd, outs = robots[s.id].step(s, inbox[s.id])  # it reads the messages its chain expects
                 for o in outs:  # as the robot process does: its neighbours first, then its command
-                    nxt[o.receiver][o.sender] = put(key_of("neighbour", o.receiver, o.sender), m.NeighbourMsg, o)
-                cmds.append(put(key_of("cmd", s.id), m.Command, cmd))
+                    key = neighbour_key.get((o.receiver, o.sender))
+                    if key is None:
+                        key = neighbour_key[o.receiver, o.sender] = keys("neighbour", i=o.receiver, j=o.sender)
+                    nxt[o.receiver][o.sender] = put(key, m.NeighbourMsg, o)
+                cmds.append(put(cmd_key[s.id], m.Command, cmd))
             world.apply(cmds)
             inbox = nxt
     except ControllerFailed as e:
@@ -183,7 +231,7 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
                                                              detail=reason))
     finally:
         try:
-            field_thread.shutdown(wait=True)
+            field.close()
         finally:
             sys.setswitchinterval(interval)
     put(keys("stop"), m.Stop, m.Stop(step=k, t=world.step_time(k), reason=reason, ok=ok))

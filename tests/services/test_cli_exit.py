@@ -84,3 +84,24 @@ def test_a_command_given_a_bad_policy_says_so_in_one_line():
     r = subprocess.run([sys.executable, "-c", "import sys, services.cli as c; sys.exit(c.guarded(lambda: 0))"],
                        capture_output=True, text=True, env=env, timeout=60, check=False)
     assert (r.returncode, r.stderr.strip()) == (2, "error: PLUME_SCHEDULER='fast': batch (the default) or inherit")
+
+
+@LINUX
+def test_prompt_scheduling_undoes_only_the_batch_policy_a_command_set(monkeypatch):
+    """A thread the run waits for goes back to the default policy when `batch_scheduling` chose SCHED_BATCH; a
+    SCHED_BATCH the user chose (``chrt -b``) is kept."""
+    out: list = []
+
+    def body(ours: bool) -> None:
+        os.sched_setscheduler(0, os.SCHED_OTHER if ours else os.SCHED_BATCH, os.sched_param(0))
+        if ours:
+            cli.batch_scheduling()
+        out.append((cli.prompt_scheduling(), os.sched_getscheduler(0)))
+
+    monkeypatch.delenv(cli.SCHEDULER_ENV, raising=False)
+    for ours in (True, False):
+        monkeypatch.setattr(cli, "_batched", False)
+        t = threading.Thread(target=body, args=(ours,))
+        t.start()
+        t.join()
+    assert out == [(True, os.SCHED_OTHER), (False, os.SCHED_BATCH)]
