@@ -31,11 +31,46 @@ this file), and keep a literal argument from adding a second specialisation.
 
 from __future__ import annotations
 
+import importlib.machinery
+import importlib.util
 import math
+import os
+import sys
 
-import numba
-import numpy as np
-from numba import types
+
+def _numba_without_all_of_scipy_linalg() -> None:
+    """Set up numba's CPU target with scipy's BLAS for Cython loaded on its own, not the whole of scipy.linalg.
+
+    numba checks for a BLAS as it sets its CPU target up (`numba.np.arraymath` imports scipy.linalg.cython_blas),
+    and importing that submodule imports all of scipy.linalg first: 0.2-0.3 s here, more than numba's own import,
+    in every process that loads these kernels, none of which uses BLAS. The extension is loaded by itself under its
+    own name for that check, then the name is taken out of `sys.modules` again: whoever imports scipy.linalg later
+    (numba's own linear algebra, in a user's kernel, too) imports it the usual way and gets the same module
+    (Cython returns the one it made), as a test checks. Anything unexpected: numba imports it the usual way."""
+    name = "scipy.linalg.cython_blas"
+    if "numba.np.arraymath" in sys.modules or "scipy.linalg" in sys.modules:
+        return
+    try:
+        import scipy  # noqa: PLC0415 (its top level only: submodules are lazy)
+
+        spec = importlib.machinery.PathFinder.find_spec(name, [os.path.join(os.path.dirname(scipy.__file__), "linalg")])
+        blas = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(blas)
+    except Exception:  # no such file, another layout: the usual way
+        return
+    sys.modules[name] = blas
+    try:
+        import numba.np.arraymath  # noqa: F401, PLC0415 (its BLAS check, now)
+    finally:
+        if sys.modules.get(name) is blas:
+            del sys.modules[name]
+
+
+_numba_without_all_of_scipy_linalg()
+
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+from numba import types  # noqa: E402
 
 _F, _I = types.float64, types.intp
 _F2, _B2 = types.float64[:, ::1], types.boolean[:, ::1]
