@@ -17,6 +17,7 @@ import multiprocessing
 import os
 import pickle
 import signal
+import socket
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -209,11 +210,13 @@ class InChildProcess:
     `finish` after it closes the file with everything handed over, once."""
 
     BATCH = 512  # messages per send (a 30-robot step is about 120)
+    BUFFER = 4 << 20  # bytes the pipe holds (asked; the system may cap it): about 25 batches
 
     def __init__(self, observer: McapObserver) -> None:
         self.path = observer.path
         ctx = multiprocessing.get_context("fork")  # nothing to import again; the child uses no thread of ours
         self._conn, child = ctx.Pipe()
+        _roomy(self._conn, self.BUFFER)
         self._proc = ctx.Process(target=_serve, args=(observer, child, self._conn), name="plume-writer",
                                  daemon=True)
         self._proc.start()
@@ -298,6 +301,18 @@ def _sigint_deferred():
                 before(*caught[0])
             elif before == signal.SIG_DFL:
                 raise KeyboardInterrupt
+
+
+def _roomy(conn, nbytes: int) -> None:
+    """Let the socket under `conn` hold `nbytes` in flight (as much of it as the system allows, best effort): with
+    the default 208 KiB, about one batch, the run's thread waited in each send for the writer to read the last one,
+    0.3 s of a plume-sim run; with room for a few dozen the writer reads them when a CPU is idle."""
+    with contextlib.suppress(OSError, ValueError):
+        sock = socket.socket(fileno=os.dup(conn.fileno()))
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, nbytes)
+        finally:
+            sock.close()
 
 
 def _serve(observer: McapObserver, conn, parents_end) -> None:

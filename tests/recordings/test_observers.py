@@ -141,3 +141,23 @@ def test_the_writer_child_runs_at_the_lowest_priority(tmp_path):
     if policy is not None:
         assert policy == os.SCHED_IDLE and os.sched_getscheduler(0) != os.SCHED_IDLE
     assert not read_recording(tmp_path / "nice.mcap").truncated  # and it still finishes the file
+
+
+def test_the_pipe_to_the_writer_holds_many_batches(tmp_path):
+    """The run hands batches over without waiting for the writer to read each (it reads when a CPU is idle): the
+    socket holds `BUFFER` bytes, or as much as the system allows, against the default of about one batch."""
+    import socket
+
+    cap = Path("/proc/sys/net/core/wmem_max")
+    if not cap.exists():
+        pytest.skip("the socket buffer limits are Linux's")
+    want = min(InChildProcess.BUFFER, int(cap.read_text()))
+    w = InChildProcess(McapObserver(tmp_path / "roomy.mcap", producer="plume-sim"))
+    try:
+        sock = socket.socket(fileno=os.dup(w._conn.fileno()))
+        got = sock.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF)
+        sock.close()
+    finally:
+        w.start(_short())
+        w.finish("done", True)
+    assert got >= want > 512 * 300  # Linux reports twice what was asked; a batch is about 512 x 300 bytes
