@@ -172,14 +172,17 @@ def simulate(sc: Scenario, *, controller: str | None = None, observers: Sequence
     for o in watchers:
         o.start(sc, members)
     counted = [0]
-    encode, decoders = m.encode, {kind: m.decoder(kind) for kind in m.ALL}
+    encode, decoders = m.encode, {}  # each kind's decoder, looked up once
     sensors_key = {i: keys("sensors", i=i) for i in world.ids}  # the same few keys every step: spelled once
     cmd_key = {i: keys("cmd", i=i) for i in world.ids}
     neighbour_key: dict[tuple[int, int], str] = {}
 
     def put(key: str, kind: type, msg: msgspec.Struct) -> msgspec.Struct:
         data = encode(msg)
-        back = decoders[kind].decode(data)
+        decoder = decoders.get(kind)
+        if decoder is None:
+            decoder = decoders[kind] = m.decoder(kind)
+        back = decoder.decode(data)
         counted[0] += 1
         for o in watchers:
             o.handle(key, kind, data, back)

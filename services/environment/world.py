@@ -125,17 +125,23 @@ class World:
         step would take out of the domain stops on its edge (`held` counts such steps): its sensors would be
         refused as impossible (`services.agent.node.Mailbox`), and the field is not modelled beyond it."""
         by_id = {c.id: c for c in cmds}
-        if sorted(by_id) != self.ids:
+        if len(by_id) != len(self.ids) or any(i not in by_id for i in self.ids):
             raise ValueError(f"commands for {sorted(by_id)} but robots are {self.ids}")
-        tau = np.array([(by_id[i].tau.x, by_id[i].tau.y) for i in self.ids], dtype=float).reshape(-1, 2)
-        r = np.array([by_id[i].r for i in self.ids], dtype=float)
+        ordered = [by_id[i] for i in self.ids]
+        tau = np.array([(c.tau.x, c.tau.y) for c in ordered], dtype=float).reshape(-1, 2)
+        r = np.array([c.r for c in ordered], dtype=float)
         if self.v_max is not None:
             speed = np.hypot(tau[:, 0], tau[:, 1])
             over = speed > self.v_max * (1 + 1e-12)
             if over.any():
                 self.clamped += int(over.sum())
                 tau[over] *= (self.v_max / speed[over])[:, None]
-        self.x = self.x + self.dt * np.einsum("nij,nj->ni", rotation(self.theta), tau)
+        # x' = R(theta) tau, R = [[cos, -sin], [sin, cos]]: `rotation` and an einsum did the same products and sums
+        cos, sin = np.cos(self.theta), np.sin(self.theta)
+        velocity = np.empty_like(tau)
+        np.subtract(cos * tau[:, 0], sin * tau[:, 1], out=velocity[:, 0])
+        np.add(sin * tau[:, 0], cos * tau[:, 1], out=velocity[:, 1])
+        self.x = self.x + self.dt * velocity
         outside = (self.x < self._lo) | (self.x > self._hi)
         if outside.any():  # the domain is the water there is: a robot that reaches its edge stays on it
             self.held += int(outside.any(axis=1).sum())

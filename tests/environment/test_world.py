@@ -30,3 +30,23 @@ def test_a_robot_stops_on_the_domain_edge_and_the_others_move_as_integrated():
     assert (w.x[2, 0], w.x[2, 1]) == (x0, y0)  # into the corner
     assert w.held == 2  # robot steps, however many coordinates were held
     assert all(sc.domain.contains((float(p[0]), float(p[1]))) for p in w.x)  # what the robots will accept
+
+
+def test_the_kinematics_step_is_the_rotation_matrix_product_bit_for_bit():
+    """`apply` writes x' = R(theta) tau out component by component; `rotation` and an einsum are the reference
+    (random headings and commands, and the headings where cos or sin is exactly 0 or -0)."""
+    from services.environment.world import rotation
+
+    n = 200
+    sc = with_overrides(load("puff"), robots=n)
+    w = World(sc)
+    rng = np.random.default_rng(3)
+    w.x = np.column_stack([rng.uniform(*sc.domain.x, n), rng.uniform(*sc.domain.y, n)])
+    w.theta = np.concatenate([rng.uniform(-10.0, 10.0, n - 6), [0.0, -0.0, np.pi / 2, -np.pi / 2, np.pi, 3.0]])
+    w.v_max = None
+    tau = rng.normal(0.0, 1e-3, (n, 2))
+    tau[:3] = [[0.0, -0.0], [-0.0, 0.0], [1e-3, 0.0]]
+    x, theta = w.x.copy(), w.theta.copy()
+    w.apply([_cmd(i + 1, float(a), float(b)) for i, (a, b) in enumerate(tau)])
+    want = x + sc.clock.dt * np.einsum("nij,nj->ni", rotation(theta), tau)
+    assert w.held == 0 and w.x.tobytes() == want.tobytes()
