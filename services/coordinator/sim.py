@@ -130,11 +130,12 @@ class _FieldThread:
                 raise error
 
     def close(self) -> None:
-        """Wait for the step in hand, then end the thread."""
-        with contextlib.suppress(BaseException):
-            self.wait()
+        """End the thread once the step in hand, if any, is done (its error is dropped: the run is ending). It does
+        not go through `wait`, so a `wait` cut short by a Ctrl-C (the step's lock taken, the step not marked done)
+        cannot hold it."""
         self._closing = True
-        self._go.release()
+        with contextlib.suppress(RuntimeError):  # released already: the thread has yet to take its turn, and ends
+            self._go.release()
         self._thread.join()
 
 

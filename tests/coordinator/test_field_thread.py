@@ -71,3 +71,47 @@ def test_the_field_thread_runs_under_the_default_policy_where_the_command_runs_u
     t.start()
     t.join()
     assert seen == [{os.SCHED_OTHER}, {os.SCHED_BATCH}]  # the field thread's, the run thread's
+
+
+class _SlowWorld(_World):
+    def __init__(self) -> None:
+        super().__init__()
+        self.entered = threading.Event()
+
+    def advance(self) -> None:
+        self.entered.set()
+        threading.Event().wait(0.3)
+        super().advance()
+
+
+def _closes_within(f: _FieldThread, seconds: float) -> bool:
+    t = threading.Thread(target=f.close, daemon=True)
+    t.start()
+    t.join(seconds)
+    return not t.is_alive() and not f._thread.is_alive()
+
+
+def test_close_waits_for_the_step_in_hand_and_ends_the_thread():
+    w = _SlowWorld()
+    f = _FieldThread(w)
+    f.start()
+    assert w.entered.wait(5)
+    assert _closes_within(f, 5) and w.steps == 1
+
+
+def test_close_ends_the_thread_after_a_wait_cut_short_between_its_two_lines():
+    """A Ctrl-C can land in `wait` after it took the step's lock and before it marked the step done; close must
+    not wait on that lock again (it would wait for ever: the thread has nothing left to release it for)."""
+    w = _World()
+    f = _FieldThread(w)
+    f.start()
+    f._done.acquire()  # what wait() had done when the interrupt came: the lock taken, _busy still True
+    assert f._busy
+    assert _closes_within(f, 5) and w.steps == 1
+
+
+def test_close_right_after_a_hand_over_ends_the_thread():
+    for _ in range(20):  # the thread may not have taken its turn yet: close then finds the lock released
+        f = _FieldThread(_World())
+        f.start()
+        assert _closes_within(f, 5)
