@@ -19,6 +19,7 @@ import pickle
 import signal
 import socket
 import threading
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -95,7 +96,11 @@ class McapObserver:
                 self._t_ns = max(self._t_ns, time_ns(t))
             run.append((key, kind, data, self._t_ns))
             if views is not None and kind in ViewBuilder.KINDS:
-                out = views.feed(m.decoder(kind).decode(data))
+                try:
+                    out = views.feed(m.decoder(kind).decode(data))
+                except BaseException:  # the messages before it are written, as `handle` wrote each before its view
+                    self._flush_run(run)
+                    raise
                 if out:
                     self._flush_run(run)
                     self._views(out)
@@ -187,13 +192,11 @@ NICE = 19  # the writer child's niceness (`_lowest_priority`)
 
 
 def _lowest_priority() -> None:
-    """The writer child's priority: niceness 19 and, where there is one (Linux) and the run has the default policy
-    or SCHED_BATCH, SCHED_IDLE. The run's threads come first; the writer takes what they leave of the CPUs, and a
-    thread of the run that wakes takes the CPU from it at once (at niceness 19 under SCHED_BATCH it waited for the
-    writer's slice to end: plume-sim's field thread started a step 1.0-1.5 ms after it was handed one)."""
-    with contextlib.suppress(AttributeError, OSError):  # AttributeError: no such policy here
-        if os.sched_getscheduler(0) in (os.SCHED_OTHER, os.SCHED_BATCH):
-            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    """The writer child's priority: niceness 19, its scheduling policy the run's. The run's threads come first; the
+    writer takes what they leave of the CPUs. plume-sim's field thread, which the run's thread waits for, runs under
+    the default policy (`services.cli.prompt_scheduling`) and so takes the CPU from the writer when it wakes.
+    (SCHED_IDLE as well made no difference once it did, 2.54 s against 2.54 s, medians of five alternating
+    `plume-sim --scenario paper-multi`, and an unprivileged process cannot leave SCHED_IDLE again.)"""
     with contextlib.suppress(OSError):
         os.nice(NICE - os.nice(0))
 
@@ -210,7 +213,8 @@ class InChildProcess:
     `finish` after it closes the file with everything handed over, once."""
 
     BATCH = 512  # messages per send (a 30-robot step is about 120)
-    BUFFER = 4 << 20  # bytes the pipe holds (asked; the system may cap it): about 25 batches
+    BUFFER = 4 << 20  # bytes the pipe holds (asked; net.core.wmem_max caps it): about 25 batches
+    STALL_S = 30.0  # `finish` gives up on a writer that neither writes nor computes for this long
 
     def __init__(self, observer: McapObserver) -> None:
         self.path = observer.path
@@ -246,7 +250,16 @@ class InChildProcess:
                 then()
 
     def _reply(self) -> str:
-        self._proc.join(30.0)
+        """The child's last word ("" once the file is closed), after it has exited: waited for as long as it works
+        (a writer far behind on a busy machine, at niceness 19, may take a while), given up on when neither its
+        file nor its CPU time has grown for `STALL_S` seconds."""
+        seen, since = _progress(self._proc.pid, self.path), time.monotonic()
+        while self._proc.is_alive():
+            self._proc.join(0.2)
+            if (now := _progress(self._proc.pid, self.path)) != seen:
+                seen, since = now, time.monotonic()
+            elif time.monotonic() - since > self.STALL_S and self._proc.is_alive():
+                return f"it has done nothing for {self.STALL_S:g} s and is still running"
         with contextlib.suppress(EOFError, OSError):
             if self._conn.poll(0):
                 return self._conn.recv()
@@ -301,6 +314,17 @@ def _sigint_deferred():
                 before(*caught[0])
             elif before == signal.SIG_DFL:
                 raise KeyboardInterrupt
+
+
+def _progress(pid: int, path: Path) -> tuple[int, int]:
+    """What grows while the writer child works: its file's size, and its CPU time where /proc tells it (-1: unknown)."""
+    size = cpu = -1
+    with contextlib.suppress(OSError):
+        size = os.stat(path).st_size
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        cpu = int(fields[11]) + int(fields[12])  # utime, stime
+    return size, cpu
 
 
 def _roomy(conn, nbytes: int) -> None:

@@ -125,8 +125,8 @@ def test_a_ctrl_c_during_a_send_neither_cuts_nor_repeats_the_batch(tmp_path):
 
 
 def test_the_writer_child_runs_at_the_lowest_priority(tmp_path):
-    """The run's own threads come first; the writer takes what they leave of the CPUs: niceness 19 and, on Linux,
-    SCHED_IDLE, so that a thread of the run that wakes takes the CPU from it at once."""
+    """The run's own threads come first; the writer takes what they leave of the CPUs: niceness 19, under the run's
+    own scheduling policy (never SCHED_IDLE, which an unprivileged process cannot leave)."""
     from recordings.observers import NICE
 
     w = InChildProcess(McapObserver(tmp_path / "nice.mcap", producer="plume-sim"))
@@ -134,12 +134,12 @@ def test_the_writer_child_runs_at_the_lowest_priority(tmp_path):
     deadline = time.monotonic() + 10
     while (nice := int(stat.read_text().rsplit(")", 1)[1].split()[16])) != NICE and time.monotonic() < deadline:
         time.sleep(0.01)
-    policy = os.sched_getscheduler(w._proc.pid) if hasattr(os, "SCHED_IDLE") else None
+    policy = os.sched_getscheduler(w._proc.pid) if hasattr(os, "sched_getscheduler") else None
     w.start(_short())
     w.finish("done", True)
     assert nice == NICE and os.nice(0) != NICE  # the run's own process keeps its priority
     if policy is not None:
-        assert policy == os.SCHED_IDLE and os.sched_getscheduler(0) != os.SCHED_IDLE
+        assert policy == os.sched_getscheduler(0)
     assert not read_recording(tmp_path / "nice.mcap").truncated  # and it still finishes the file
 
 
@@ -151,13 +151,103 @@ def test_the_pipe_to_the_writer_holds_many_batches(tmp_path):
     cap = Path("/proc/sys/net/core/wmem_max")
     if not cap.exists():
         pytest.skip("the socket buffer limits are Linux's")
+    import multiprocessing
+
+    def sndbuf(conn) -> int:
+        sock = socket.socket(fileno=os.dup(conn.fileno()))
+        try:
+            return sock.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF)
+        finally:
+            sock.close()
+
     want = min(InChildProcess.BUFFER, int(cap.read_text()))
+    plain = multiprocessing.get_context("fork").Pipe()
+    default = sndbuf(plain[0])
+    for c in plain:
+        c.close()
     w = InChildProcess(McapObserver(tmp_path / "roomy.mcap", producer="plume-sim"))
     try:
-        sock = socket.socket(fileno=os.dup(w._conn.fileno()))
-        got = sock.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF)
-        sock.close()
+        got = sndbuf(w._conn)
     finally:
         w.start(_short())
         w.finish("done", True)
-    assert got >= want > 512 * 300  # Linux reports twice what was asked; a batch is about 512 x 300 bytes
+    # Linux keeps twice what was asked (net.core.wmem_max caps what is asked): more than a plain pipe's even where
+    # the cap is the stock 208 KiB; a batch is about 512 x 300 bytes
+    assert got >= 2 * want > default and want > 512 * 300
+
+
+class _Slow(McapObserver):
+    """A writer far behind: it works (computes) for `busy` seconds before it closes the file, or sleeps."""
+
+    def __init__(self, *a, busy: float = 0.0, asleep: float = 0.0, **kw) -> None:
+        super().__init__(*a, **kw)
+        self.busy, self.asleep = busy, asleep
+
+    def finish(self, reason: str = "", ok: bool = True) -> None:
+        end = time.monotonic() + self.busy
+        while time.monotonic() < end:
+            sum(range(10_000))
+        time.sleep(self.asleep)
+        super().finish(reason, ok)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="a child's CPU time is read from /proc")
+def test_finish_waits_for_a_writer_that_works_longer_than_the_stall_limit(tmp_path):
+    out = tmp_path / "behind.mcap"
+    w = InChildProcess(_Slow(out, producer="plume-sim", busy=2.0))
+    w.STALL_S = 0.5
+    w.start(_short())
+    w.finish("done", True)
+    assert not read_recording(out).truncated
+
+
+def test_finish_gives_up_on_a_writer_that_does_nothing_for_the_stall_limit(tmp_path):
+    w = InChildProcess(_Slow(tmp_path / "stuck.mcap", producer="plume-sim", asleep=60.0))
+    w.STALL_S = 0.5
+    proc = w._proc
+    w.start(_short())
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(OSError, match=r"has done nothing for 0\.5 s and is still running"):
+            w.finish("done", True)
+        assert time.monotonic() - t0 < 10.0
+    finally:
+        proc.kill()
+        proc.join(10)
+
+
+def test_a_view_that_fails_leaves_the_messages_before_it_in_the_file(tmp_path):
+    """As when each message was written before its view was made: the batch's messages up to the one whose view
+    failed are in the file (the writer child then finishes it)."""
+    from recordings.views import ViewBuilder
+
+    sc = _short()
+    items: list = []
+
+    class _Batches:
+        def start(self, sc, members): ...
+        def handle(self, key, kind, data, msg): items.append((key, kind, data, getattr(msg, "t", None)))
+        def finish(self, reason, ok): ...
+
+    simulate(sc, observers=[_Batches()], collect=False)
+    fed = [n for n, it in enumerate(items) if it[1] in ViewBuilder.KINDS]
+    bad = fed[len(fed) // 2]  # the message whose view fails, in the middle of the run
+    obs = McapObserver(tmp_path / "views.mcap", producer="plume-sim")
+    obs.start(sc, [])
+    obs.handle_batch(items[:1])  # the Start
+    feed, calls = obs.views.feed, [0]
+
+    def failing(msg):
+        calls[0] += 1
+        if calls[0] == len([n for n in fed if 0 < n <= bad]):
+            raise ValueError("a bug in a view")
+        return feed(msg)
+
+    obs.views.feed = failing
+    with pytest.raises(ValueError, match="a bug in a view"):
+        obs.handle_batch(items[1:])
+    obs.finish("the recording failed", False)
+    rec = read_recording(tmp_path / "views.mcap")
+    keys = {key for key, *_ in items}  # the bus's, not the views' nor the derived errors
+    bus = [topic for topic, *_ in rec.messages if topic in keys]
+    assert bus == [key for key, *_ in items[:bad + 1]], "every bus message up to and with the one whose view failed"
