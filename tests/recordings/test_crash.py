@@ -198,13 +198,68 @@ N_SLOW = 1600  # messages of 22 kB: 35 MB, more than the queues between a publis
 def test_a_slow_writer_loses_nothing_the_run_waits_for_it(tmp_path, disk, waits_s):
     """The recorder's own loop on a real bus, its inbox made small (32 samples) and its disk slow: a participant
     publishing 1600 messages of 22 kB as fast as it can is held back (back-pressure), and every message it
-    published is in the recording, in order, byte for byte."""
+    published is in the recording, in order, byte for byte.
+
+    As in a run, the router is a process of its own (plume-up's), and the recorder's session does not share its
+    zenoh runtime with a router: here the recorder and the publisher are a process spawned for the test (nothing
+    of this one's zenoh in it). With the router, the recorder and the publisher in the test's process, the run
+    once stalled in a full suite (1252 of 1600 written; never with the test alone), and with that process's
+    zenoh runtime at one RX worker the "slow" case stalled every time: the router's forwarding and the
+    recorder's full inbox held the same workers."""
+    import multiprocessing
+
+    proc = multiprocessing.get_context("spawn").Process(target=_slow_writer, args=(tmp_path, disk, waits_s))
+    proc.start()
+    proc.join(180)
+    if proc.is_alive():
+        proc.kill()
+        proc.join(10)
+    failure = tmp_path / "failure.txt"
+    assert proc.exitcode == 0, failure.read_text() if failure.exists() else f"exit {proc.exitcode}"
+
+
+ROUTER = """
+import sys
+from services.bus import open_router
+with open_router([sys.argv[1]]):
+    print("up", flush=True)
+    sys.stdin.read()  # until the test closes it
+"""
+
+
+@contextlib.contextmanager
+def _router_process(endpoint: str):
+    """The embedded router (`services.bus.open_router`) in a process of its own, as plume-up's is."""
+    p = subprocess.Popen([sys.executable, "-c", ROUTER, endpoint], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                         text=True)
+    try:
+        assert p.stdout.readline() == "up\n", "the router did not open"
+        yield
+    finally:
+        p.stdin.close()
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(10)
+
+
+def _slow_writer(tmp_path: Path, disk: dict, waits_s: float) -> None:
+    """The test's body, in the spawned process: an assertion that fails is written to failure.txt, exit 1."""
+    try:
+        _slow_writer_checks(tmp_path, disk, waits_s)
+    except AssertionError as e:
+        (tmp_path / "failure.txt").write_text(f"{e}")
+        raise SystemExit(1) from None
+
+
+def _slow_writer_checks(tmp_path: Path, disk: dict, waits_s: float) -> None:
     n, capacity = N_SLOW, 32
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     rng = np.random.default_rng(7)
     grids = [m.pack_grid(rng.random((70, 70))) for _ in range(8)]  # random: 22 kB packed
     payloads = [m.encode(m.FieldSnapshot(k, 2 + k / 100, 0.0, 0.0, 1.0, 1.0, 70, 70, grids[k % 8])) for k in range(n)]
-    with open_router([endpoint]), Node(BusParams(connect=(endpoint,))) as rnode, \
+    with _router_process(endpoint), Node(BusParams(connect=(endpoint,))) as rnode, \
             Node(BusParams(connect=(endpoint,))) as pub:
         rnode.listen(K.everything, K.wake("recorder"), capacity)
         obs = _observer(tmp_path, chunk_size=recorder.CHUNK_SIZE)
