@@ -59,36 +59,12 @@ class _Writer(Writer):
     _BASE = _HEAD.size - 9
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
-        cb = self._Writer__chunk_builder
-        if cb is None:
-            super().add_message(channel_id, log_time, data, publish_time, sequence)
-            return
-        stats = self._Writer__statistics
-        if stats.message_count == 0 or log_time < stats.message_start_time:
-            stats.message_start_time = log_time
-        if log_time > stats.message_end_time:  # noqa: PLR1730 (a comparison costs less than a call, per message)
-            stats.message_end_time = log_time
-        stats.channel_message_counts[channel_id] += 1
-        stats.message_count += 1
-        if cb.num_messages == 0 or log_time < cb.message_start_time:
-            cb.message_start_time = log_time
-        if log_time > cb.message_end_time:  # noqa: PLR1730
-            cb.message_end_time = log_time
-        index = cb.message_indices.get(channel_id)
-        if index is None:
-            index = cb.message_indices[channel_id] = _MessageIndex(channel_id=channel_id, records=[])
-        buf = cb.record_writer._buffer  # the chunk's BytesIO (`RecordBuilder.write` is a call around its write)
-        offset = buf.tell()
-        index.records.append((log_time, offset))
-        cb.num_messages += 1
-        buf.write(self._HEAD.pack(0x05, self._BASE + len(data), channel_id, sequence, log_time, publish_time))
-        buf.write(data)
-        if offset + self._HEAD.size + len(data) > self._Writer__chunk_size:
-            self._Writer__finalize_chunk()
+        self.add_messages(((channel_id, log_time, data, publish_time, sequence),))
 
     def add_messages(self, items: Iterable[tuple[int, int, bytes, int, int]]) -> None:
-        """`add_message` of each (channel id, log time, data, publish time, sequence) in turn: the same bytes, with
-        what every message looks up looked up once per chunk (the writer child's batches)."""
+        """Each (channel id, log time, data, publish time, sequence) in turn, as mcap's `add_message` writes it (the
+        same bytes), with what every message looks up looked up once per chunk (the writer child's batches;
+        `add_message` is a batch of one)."""
         head, base, limit = self._HEAD.pack, self._BASE, self._Writer__chunk_size
         stats = self._Writer__statistics
         counts = stats.channel_message_counts
