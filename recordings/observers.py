@@ -194,9 +194,9 @@ NICE = 19  # the writer child's niceness (`_lowest_priority`)
 def _lowest_priority() -> None:
     """The writer child's priority: niceness 19, its scheduling policy the run's. The run's threads come first; the
     writer takes what they leave of the CPUs. plume-sim's field thread, which the run's thread waits for, runs under
-    the default policy (`services.cli.prompt_scheduling`) and so takes the CPU from the writer when it wakes.
-    (SCHED_IDLE as well made no difference once it did, 2.54 s against 2.54 s, medians of five alternating
-    `plume-sim --scenario paper-multi`, and an unprivileged process cannot leave SCHED_IDLE again.)"""
+    the default policy (`services.cli.prompt_scheduling`) and so takes the CPU from the writer when it wakes. Not
+    SCHED_IDLE: it gained nothing once the field thread had that policy (README, "Speed"), and an unprivileged
+    process cannot leave SCHED_IDLE again to catch up."""
     with contextlib.suppress(OSError):
         os.nice(NICE - os.nice(0))
 

@@ -85,9 +85,19 @@ class _SlowWorld(_World):
 
 
 def _closes_within(f: _FieldThread, seconds: float) -> bool:
-    t = threading.Thread(target=f.close, daemon=True)
+    """close() returns within `seconds`, raising nothing, and the field thread has ended."""
+    raised: list[BaseException] = []
+
+    def close() -> None:
+        try:
+            f.close()
+        except BaseException as e:  # reported by the assertion below
+            raised.append(e)
+
+    t = threading.Thread(target=close, daemon=True)
     t.start()
     t.join(seconds)
+    assert not raised, f"close raised {raised[0]!r}"
     return not t.is_alive() and not f._thread.is_alive()
 
 

@@ -210,7 +210,8 @@ def test_finish_gives_up_on_a_writer_that_does_nothing_for_the_stall_limit(tmp_p
     try:
         with pytest.raises(OSError, match=r"has done nothing for 0\.5 s and is still running"):
             w.finish("done", True)
-        assert time.monotonic() - t0 < 10.0
+        took = time.monotonic() - t0
+        assert 0.5 <= took < 2.5, took  # the stall limit, and not much more (it looks five times a second)
     finally:
         proc.kill()
         proc.join(10)
