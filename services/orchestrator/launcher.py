@@ -107,16 +107,28 @@ def _child(req: dict, keep_out: list[int]) -> None:
         os._exit(code)
 
 
-def serve() -> int:
-    """The launcher's main loop: fork on request, report exits; single-threaded, so forking is safe."""
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG: plume-up gone
+def preload() -> None:
+    """Import everything a robot imports on its way to its first step, once, before any fork.
+
+    A module a forked robot imports itself costs every robot its CPU: numpy, which the estimator (array sensing)
+    imports, was imported in each child, and took 200 ms of CPU a robot (a 1000-robot run spent 200 CPU-seconds
+    joining). `tests/orchestrator/test_launcher.py` checks that a robot's start-up imports nothing after this."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # numpy's BLAS starts no thread
+        os.environ[var] = "1"  # (plume-up gives every participant one): the launcher stays single-threaded
     import setproctitle  # noqa: F401, PLC0415
 
     import services.agent.arc  # noqa: PLC0415 (the built-in controllers and everything a robot imports)
     import services.agent.cli  # noqa: PLC0415
+    import services.agent.estimator  # noqa: PLC0415 (numpy: every robot builds its estimator, array sensing or not)
     import services.agent.node  # noqa: PLC0415
     import services.agent.paper  # noqa: F401, PLC0415
+
+
+def serve() -> int:
+    """The launcher's main loop: fork on request, report exits; single-threaded, so forking is safe."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG: plume-up gone
+    preload()
 
     out = sys.stdout.fileno()
     r, w = os.pipe()
