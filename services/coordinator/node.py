@@ -344,4 +344,7 @@ class Deadlines:
         if status.step == k and status.missing:
             missing = [i for i in status.missing if i in self.team.ids]
             return Late(head + f"robots {missing} have not sent their command of step {k}", missing)
+        if status.step is None:
+            return Late(head + f"the environment waits for a tick (tick {k} has not reached it, or its "
+                        f"EnvDone of step {k} has not reached us)", [])
         return Late(head + f"the environment has not finished step {k} (it is at step {status.step})", [])

@@ -8,6 +8,8 @@ apply them together in robot order, publish EnvDone(k).
 
 from __future__ import annotations
 
+import threading
+
 import msgspec
 
 from schemas import messages as m
@@ -23,7 +25,8 @@ class EnvNode:
         self.world, self.node, self.keys, self.rep = world, node, keys, rep
         self.steps = world.sc.clock.steps
         self.next_step, self.collecting, self.cmds = 0, None, {}
-        self.status = m.EnvStatus()
+        self.waiting: set[int] = set()  # the running robots whose command of step `collecting` is still to come
+        self._lock = threading.Lock()  # `waiting` is read by the status queryable, on zenoh's thread
         schema = m.schema_name
         self.truth = node.publisher(keys("truth"), schema(m.Truth))
         self.field = node.publisher(keys("field"), schema(m.FieldSnapshot))
@@ -41,7 +44,14 @@ class EnvNode:
     def idle(self) -> None:
         if self.collecting is not None:
             self.rep.log.info("step %d: waiting for the commands of robots %s", self.collecting,
-                              sorted(set(self.world.ids) - set(self.cmds)))
+                              self.status().missing)
+
+    def status(self) -> m.EnvStatus:
+        """The step being collected and whose commands it waits for: the coordinator asks when a step is late.
+        Made when asked, not kept up to date with every command (a sorted list of the team each time made a
+        step's commands cost N^2)."""
+        with self._lock:
+            return m.EnvStatus(self.collecting, sorted(self.waiting))
 
     def on(self, key: str, msg: msgspec.Struct) -> bool:
         w = self.world
@@ -52,12 +62,15 @@ class EnvNode:
             for rid in [i for i in w.ids if i not in msg.ids]:
                 w.remove(rid)
                 self.cmds.pop(rid, None)
+                with self._lock:
+                    self.waiting.discard(rid)
                 self.rep.log.info("robot %d left the world (chain epoch %d)", rid, msg.epoch)
         elif isinstance(msg, m.Tick):
             if msg.step != self.next_step or self.collecting is not None:
                 self.rep.reject(*self.step_time(), key, f"tick {msg.step} while at step {self.next_step}")
                 return True
-            self.collecting, self.cmds = msg.step, {}
+            with self._lock:
+                self.collecting, self.cmds, self.waiting = msg.step, {}, set(w.ids)
             self._publish_step(msg.step)
             if msg.step < self.steps:
                 w.advance()  # the field does not wait for the robots: advance it while they compute
@@ -66,10 +79,11 @@ class EnvNode:
                 self.rep.reject(*self.step_time(), key, why)
                 return True
             self.cmds[msg.id] = msg
+            with self._lock:
+                self.waiting.discard(msg.id)
         else:
             self.rep.reject(*self.step_time(), key, f"{type(msg).__name__} is not for the environment")
             return True
-        self.status = m.EnvStatus(self.collecting, sorted(set(w.ids) - set(self.cmds)))
         if self.collecting is not None and (self.collecting == self.steps or len(self.cmds) == len(w.ids)):
             if self.collecting < self.steps:
                 w.apply([self.cmds[i] for i in w.ids])
@@ -77,7 +91,8 @@ class EnvNode:
                     self.links.put(m.encode(w.links))
             self.done.put(m.encode(m.EnvDone(step=self.collecting, t=w.step_time(self.collecting),
                                              commands=len(self.cmds))))
-            self.next_step, self.collecting = self.collecting + 1, None
+            with self._lock:
+                self.next_step, self.collecting = self.collecting + 1, None
         return True
 
     def _publish_step(self, k: int) -> None:
@@ -95,10 +110,10 @@ class EnvNode:
     def _check_command(self, c: m.Command) -> str | None:
         if self.collecting is None or c.step != self.collecting:
             return f"command of step {c.step} while {'idle' if self.collecting is None else f'at {self.collecting}'}"
-        if c.id not in self.world.ids:
-            return f"command from robot {c.id}, which is not running"
         if c.id in self.cmds:
             return f"duplicate command of robot {c.id} for step {c.step}"
+        if c.id not in self.waiting:  # (a set: the team's list, searched for every command, made a step N^2)
+            return f"command from robot {c.id}, which is not running"
         return None
 
 
@@ -115,7 +130,7 @@ def run(sc: Scenario | None, params: BusParams, prefix: str = "plume", wait: flo
         for k in ("topology", "stop"):
             node.subscribe(keys(k))
         watch_coordinator(node, keys)
-        node.serve(keys("status"), lambda _q: m.encode(part.status))
+        node.serve(keys("status"), lambda _q: m.encode(part.status()))
         node.token(keys.alive("env"))
         rep.ready()
         rep.log.info("ready: %d robots, %d steps, grid %dx%d", len(world.ids), part.steps, world.grid.nx,
