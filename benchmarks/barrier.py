@@ -22,6 +22,7 @@ from services.node import ENDINGS, block_signals, handle_signals
 # participant i answers on ACK, inside the ticking side's inbox, `bench/ack/in/**`.
 INBOX, TICK = "bench", "bench/in/tick"
 ACKS, ACK = "bench/ack", "bench/ack/in/{i}"
+JOIN_S_PER_PROCESS = 1.0  # s of joining allowed per participant, if more than `timeout`: each imports zenoh anew
 
 
 def participant(i: int, params: BusParams, prefix: str) -> int:
@@ -45,19 +46,25 @@ def participant(i: int, params: BusParams, prefix: str) -> int:
 
 def measure(node: Node, keys: Keys, endpoint: str, n: int, ticks: int, timeout: float = 120.0) -> float:
     """Ticks per second of a bare barrier with n participant processes (started and stopped here)."""
+    from services.orchestrator.supervise import JOIN_WINDOW  # noqa: PLC0415 (not in the participants' imports)
+
     node.listen(keys.inbox(ACKS), keys.wake(ACKS))
     alive: set[str] = set()
     node.watch_liveliness(f"{keys.prefix}/alive/robot/*", lambda k, a: (alive.add if a else alive.discard)(k))
     env = {**os.environ, "PLUME_PARENT_PID": str(os.getpid())}  # they leave if the bench dies (services.node)
-    procs = [subprocess.Popen([sys.executable, "-P", "-m", "benchmarks.barrier", "--id", str(i),
-                               "--connect", endpoint, "--prefix", keys.prefix], stdin=subprocess.DEVNULL, env=env)
-             for i in range(1, n + 1)]
+    procs: list[subprocess.Popen] = []
     try:
-        end = time.monotonic() + timeout
+        end = time.monotonic() + max(timeout, JOIN_S_PER_PROCESS * n)
         while len(alive) < n:
             if time.monotonic() > end:
                 raise RuntimeError(f"only {len(alive)} of {n} barrier participants joined")
-            time.sleep(0.05)
+            # started in a window, as plume-up starts its robots: 1000 started at once on 2 cores starved each
+            # other past zenoh's open timeout, and 392 of them never joined
+            while len(procs) < n and len(procs) - len(alive) < JOIN_WINDOW:
+                procs.append(subprocess.Popen([sys.executable, "-P", "-m", "benchmarks.barrier", "--id",
+                                               str(len(procs) + 1), "--connect", endpoint, "--prefix", keys.prefix],
+                                              stdin=subprocess.DEVNULL, env=env))
+            time.sleep(0.02)
         tick = node.publisher(f"{keys.prefix}/{TICK}", m.schema_name(m.Tick))
         t0 = 0.0
         for k in range(ticks + 10):  # 10 warm-up ticks

@@ -37,6 +37,9 @@ def pss_mib(pid: int) -> float | None:
     return None
 
 
+BASELINES_UP_TO = 300  # plume-bench bus: the empty barriers' largest N by default (--baselines-up-to)
+
+
 @dataclass
 class FullRun:
     rate: float                 # steps per second over the steps after the first few
@@ -143,6 +146,13 @@ def helics_rate(n: int, steps: int) -> float | None:
         return None
 
 
+def _count(s: str) -> int:
+    """A whole number, 0 or more (argparse's type for --baselines-up-to)."""
+    if not s.isdigit():
+        raise argparse.ArgumentTypeError(f"{s!r} is not a whole number, 0 or more")
+    return int(s)
+
+
 def _median(values: list[float]) -> float:
     import statistics  # noqa: PLC0415
 
@@ -150,30 +160,40 @@ def _median(values: list[float]) -> float:
 
 
 def bus(a: argparse.Namespace) -> int:
-    """Each N: our bare barrier, HELICS's empty barrier and our full step, in turn, in the same run."""
+    """Each N: our bare barrier, HELICS's empty barrier and our full step, in turn, in the same run; then the full
+    step's CPU per robot-step against the first N's, the figure that says whether the cost grows linearly."""
     from schemas.scenario import load  # noqa: PLC0415
 
     dt = load(a.scenario).clock.dt
     print(f"plume-bench bus: scenario {a.scenario}, {a.steps} steps per run, dt = {dt:g} s; each N measures our "
-          "bare barrier, HELICS's empty star barrier (1 + N federates, TCP core) and our full step in turn")
+          "bare barrier, HELICS's empty star barrier (1 + N federates, TCP core) and our full step in turn"
+          f"{f' (the two barriers up to N = {a.baselines_up_to}, --baselines-up-to)' if a.baselines_up_to else ''}")
     acl_head = (f" | {'median steps/s: plain':>21} {'ACL':>6} {'ACL/plain':>9} | router CPU ms/step: plain, ACL"
                 if a.acl else "")
-    print(f"{'robots':>6} {'steps/s':>8} {'RTF':>5} {'barrier/s':>9} {'HELICS/s':>9} {'full/HELICS':>11} "
-          f"{'barrier/full':>12} {'wall s':>7}   CPU ms per step: env, robots (all), coordinator, recorder, router"
-          f"{acl_head}")
+    print(f"{'robots':>6} {'steps/s':>8} {'RTF':>5} {'x N':>7} {'CPU ms/robot-step':>17} {'vs first':>8} "
+          f"{'barrier/s':>9} {'HELICS/s':>9} {'full/HELICS':>11} {'barrier/full':>12} {'wall s':>7}   "
+          f"CPU ms per step: env, robots (all), coordinator, recorder, router{acl_head}")
+    first: float | None = None
+    helics_missing = False
     with tempfile.TemporaryDirectory(prefix="plume-bench-") as tmp:
         for n in a.robots:
-            barrier = bare_barrier_rate(n, a.steps)
-            helics = None if a.no_helics else helics_rate(n, a.steps)
+            baselines = not a.baselines_up_to or n <= a.baselines_up_to
+            barrier = bare_barrier_rate(n, a.steps) if baselines else None
+            helics = None if a.no_helics or not baselines else helics_rate(n, a.steps)
+            helics_missing |= baselines and not a.no_helics and helics is None
             run = full_run_rate(n, a.steps, a.scenario, Path(tmp))
             cpu = run.cpu
             where = ", ".join(f"{cpu.get(k, 0.0):.2f}" for k in ("env", "robots", "coordinator", "recorder",
                                                                    "router"))
+            per_robot = sum(cpu.values()) / n  # every process's CPU, robots' and the rest's, per robot and step
+            first = per_robot if first is None else first
             h = f"{helics:>9.1f} {run.rate / helics:>11.2f}" if helics else f"{'-':>9} {'-':>11}"
+            b = f"{barrier:>9.1f}" if barrier else f"{'-':>9}"
+            bf = f"{barrier / run.rate:>12.2f}" if barrier else f"{'-':>12}"
             with_acl = acl_columns(n, a, Path(tmp), run) if a.acl else ""
-            print(f"{n:>6} {run.rate:>8.1f} {run.rate * dt:>5.2f} {barrier:>9.1f} {h} {barrier / run.rate:>12.2f} "
-                  f"{run.wall:>7.1f}   {where}{with_acl}", flush=True)
-    if helics is None and not a.no_helics:
+            print(f"{n:>6} {run.rate:>8.1f} {run.rate * dt:>5.2f} {run.rate * n:>7.0f} {per_robot:>17.3f} "
+                  f"{per_robot / first:>8.2f} {b} {h} {bf} {run.wall:>7.1f}   {where}{with_acl}", flush=True)
+    if helics_missing:
         print("(HELICS is not installed: pip install 'plume-cosim[bench]')")
     return 0
 
@@ -310,6 +330,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="also run each N with access control (plume-up's default) and show both rates")
     b.add_argument("--pairs", type=positive_int, default=3, help="with --acl: plain/ACL run pairs per N (default 3)")
     b.add_argument("--no-helics", action="store_true", help="leave HELICS's barrier out")
+    b.add_argument("--baselines-up-to", type=_count, default=BASELINES_UP_TO, metavar="N",
+                   help=f"measure the two empty barriers only for N up to this (default {BASELINES_UP_TO}; 0: "
+                        "every N): their 1 + N processes each load zenoh or HELICS anew, minutes at N = 1000")
     mem = sub.add_parser("memory", help="PSS per process by role, half-way through a run")
     mem.add_argument("--robots", type=robot_counts, default=[30, 100], help="comma-separated N (default 30,100)")
     mem.add_argument("--steps", type=positive_int, default=200, help="steps per run (default 200)")

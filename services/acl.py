@@ -8,11 +8,14 @@ router, silently for the sender; a session without credentials or with a wrong p
 
 The chain can heal: when robot i is lost, i-1 and i+1 become neighbours, and the boundary robots are linked
 to each other, so after enough losses any two robots may be neighbours. A Zenoh policy is fixed when the
-router starts, so robot i may put `env/in/cmd/i` and `robot/j/in/from/i` for every other robot j of the run, and
-nothing else under `robot/` or `env/`. The ACL makes the sender's key its identity (only robot i's credentials
-can put `.../from/i` or `cmd/i`, and `schemas.validate` checks that the message names the same robot); which of
-those robots are *current* neighbours is enforced by the receiver, whose mailbox refuses, counts and reports a
-message from a robot that is not its neighbour in the chain in force (`services.agent.node.Mailbox.offer`).
+router starts, so robot i may put `env/in/cmd/i` and `robot/*/in/from/i` (one key expression: its messages to
+any robot), and nothing else under `robot/` or `env/`. The ACL makes the sender's key its identity (only robot
+i's credentials can put `.../from/i` or `cmd/i`, and `schemas.validate` checks that the message names the same
+robot); who may hear it is the receivers' subscriptions (robot j reads only `robot/j/in/**`), and which robots
+are *current* neighbours is enforced by the receiver, whose mailbox refuses, counts and reports a message from a
+robot that is not its neighbour in the chain in force (`services.agent.node.Mailbox.offer`). The policy was once
+`robot/j/in/from/i` for every other robot j: N - 1 key expressions a robot, N^2 in all, which at 1000 robots
+took 5.6 s to write and 12.7 s for the router to load, and made each session's admission slower.
 
 A denied message is dropped at the router without a word to the sender; with RUST_LOG set to
 `zenoh::net::routing::interceptor=trace`, the router's log (plume-up's stdout) names the user, the message
@@ -76,7 +79,7 @@ def grants(keys: Keys, name: str, robot_ids: Sequence[int]) -> Grants:
         raise ValueError(f"unknown process {name!r}")
     if rid not in ids:
         raise ValueError(f"{name} is not a process of a run with robots {ids}")
-    return Grants(put=(keys("cmd", i=rid), *(keys("neighbour", i=j, j=rid) for j in ids if j != rid), *own),
+    return Grants(put=(keys("cmd", i=rid), keys.any("neighbour", j=rid), *own),
                   receive=(keys.inbox("robot", rid), keys("topology"), keys("stop")), query=join,
                   token=(keys.alive("robot", rid),), watch=coordinator_token)
 

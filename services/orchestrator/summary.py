@@ -80,7 +80,24 @@ def print_summary(s: dict, text: str) -> None:
     if s["no_stats_from"]:
         who = ", ".join(s["no_stats_from"][:8]) + (" ..." if len(s["no_stats_from"]) > 8 else "")
         print(f"            no Stats from {who}: their keys were checked against what their receivers counted")
-    print(f"wall time   {s['wall_s']:.1f} s")
+    print(f"wall time   {s['wall_s']:.1f} s{_phases_text(s.get('phases_s'))}")
+
+
+def phases(wall: float, first_tick: float | None, stop: float | None, summary: float) -> dict[str, float] | None:
+    """Where a run's wall time went, in seconds: `start` (plume-up's start to the first tick: the processes,
+    their joining), `steps` (the first tick to the Stop), `end` (the Stop to the last process gone: the Stats, the
+    recording's end) and `summary` (reading the recording for this summary, after the wall time)."""
+    if first_tick is None or stop is None:
+        return None
+    return {"start": round(first_tick, 2), "steps": round(stop - first_tick, 2), "end": round(wall - stop, 2),
+            "summary": round(summary, 2)}
+
+
+def _phases_text(p: dict[str, float] | None) -> str:
+    if not p:
+        return ""
+    return (f": {p['start']:.1f} s to the first step, {p['steps']:.1f} s of steps, {p['end']:.1f} s to the "
+            f"end; then {p['summary']:.1f} s for this summary")
 
 
 def to_json(s: dict) -> str:

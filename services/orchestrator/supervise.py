@@ -27,7 +27,8 @@ from services.bus import CLIENT_RUNTIME
 from services.errors import PROCESS_ENV, StartError
 from services.orchestrator.launcher import Forked, Launcher
 
-CHILD_EXIT_WAIT_S = 20.0
+CHILD_EXIT_WAIT_S = 20.0  # how long the children of a run that ended may take to leave on their own, plus ...
+CHILD_EXIT_WAIT_PER_PROCESS_S = 0.1  # ... this per process: 1000 robots leaving at once on 2 cores took 40 s
 # Every participant computes on one thread: with a process per robot the cores are already shared, and BLAS threads
 # (the flow solve, numpy) only contend for them (the steady solve took 1.5x the CPU with OpenBLAS's threads).
 ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
@@ -218,9 +219,13 @@ def external_instructions(endpoint: str, robots: int, creds: Path, prefix: str, 
     return "\n".join(out)
 
 
-def stop_children(kids: list[Child], grace: float = CHILD_EXIT_WAIT_S, term_grace: float = 3.0) -> None:
-    """Wait `grace` seconds for children to leave on their own, then terminate them, wait `term_grace` seconds,
-    then kill: none is left behind."""
+def stop_children(kids: list[Child], grace: float | None = None, term_grace: float = 3.0) -> None:
+    """Wait `grace` seconds (by default CHILD_EXIT_WAIT_S, and CHILD_EXIT_WAIT_PER_PROCESS_S more for each child)
+    for children to leave on their own, then terminate them, wait `term_grace` seconds, then kill: none is left
+    behind. Each one's last Stats, the recording's end, are sent in the grace: a grace that does not grow with the
+    team terminated 23 robots of 1000, and the recorder, before their Stats were in."""
+    if grace is None:
+        grace = CHILD_EXIT_WAIT_S + CHILD_EXIT_WAIT_PER_PROCESS_S * len(kids)
     end = time.monotonic() + grace
     for sig in (None, signal.SIGTERM, signal.SIGKILL):
         for k in kids:

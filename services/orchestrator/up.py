@@ -239,7 +239,7 @@ def _plan(o: UpOptions) -> _Plan:
 
 def _run(o: UpOptions, plan: _Plan) -> tuple[Watched, float, int]:
     """Start the run's processes, follow it, stop them all: (what plume-up saw, wall seconds, the exit status of
-    an interrupt or 0)."""
+    an interrupt or 0). `Watched.first_tick_at` and `stop_at` are made relative to the start here."""
     from services import acl  # noqa: PLC0415
 
     sc, out, keys = plan.sc, plan.out, Keys(o.prefix)
@@ -279,6 +279,8 @@ def _run(o: UpOptions, plan: _Plan) -> tuple[Watched, float, int]:
                 _stop(node, keys, run, kids, injector, plan.log)
                 digest.finish()
             wall = time.monotonic() - t0
+            run.first_tick_at = None if run.first_tick_at is None else run.first_tick_at - t0
+            run.stop_at = None if run.stop_at is None else run.stop_at - t0
     finally:
         _on_sigterm(before)
     out.with_suffix(".scenario.json").unlink(missing_ok=True)
@@ -316,7 +318,7 @@ def _on_sigterm(handler):
 
 
 def _result(plan: _Plan, run: Watched, wall: float, interrupted: int) -> UpResult:
-    from services.orchestrator.summary import complete, expected_participants, read, summarise  # noqa: PLC0415
+    from services.orchestrator.summary import complete, expected_participants, phases, read, summarise  # noqa: PLC0415
 
     out, log = plan.out, plan.log
     if interrupted:
@@ -326,7 +328,9 @@ def _result(plan: _Plan, run: Watched, wall: float, interrupted: int) -> UpResul
     if run.stop is None or not run.stop.ok:
         reason = run.stop.reason if run.stop else "the coordinator exited without stopping the run"
         return UpResult(out, log, None, EXIT_FAILED, reason)
+    t0 = time.monotonic()
     s, text = summarise(read(out), expected_participants(plan.sc.robots.ids), wall)
+    s["phases_s"] = phases(wall, run.first_tick_at, run.stop_at, time.monotonic() - t0)
     return UpResult(out, log, s, 0 if complete(s) else EXIT_LOST, "" if complete(s) else "messages missing", text)
 
 

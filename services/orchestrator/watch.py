@@ -27,6 +27,8 @@ class Watched:
     stop: m.Stop | None = None
     diagnostics: list[m.Diagnostic] = field(default_factory=list)
     left_early: str = ""  # a participant that exited before it joined: the run's end, in one line
+    first_tick_at: float | None = None  # time.monotonic() of the first Tick, and of the Stop, as plume-up saw them
+    stop_at: float | None = None
 
 
 def watch(node, keys: Keys, run: Watched, kids: list[Child], sc: Scenario, progress: bool,
@@ -62,10 +64,12 @@ def watch(node, keys: Keys, run: Watched, kids: list[Child], sc: Scenario, progr
             except msgspec.MsgspecError:
                 continue
             if isinstance(msg, m.Tick):
+                if run.first_tick_at is None:
+                    run.first_tick_at = time.monotonic()
                 run.last_step = msg.step
                 ticks.on(msg)
             elif isinstance(msg, m.Stop):
-                run.stop = msg
+                run.stop, run.stop_at = msg, run.stop_at or time.monotonic()
             elif isinstance(msg, m.Diagnostic):
                 run.diagnostics.append(msg)
                 if msg.level == "error":

@@ -90,10 +90,14 @@ def test_a_robot_puts_only_its_command_its_messages_and_its_reports():
         assert not puts("robot-3", key), key
 
 
-def test_a_robot_puts_only_into_the_inboxes_of_the_other_robots_of_the_run():
-    """docs/faults.md, "Access control": robot i may put its messages for "other robots of the run", no more."""
-    assert not puts("robot-3", to(3, 3)), "robot 3 may put into its own inbox as its own neighbour"
-    assert not puts("robot-3", to(3, 6)), "robot 3 may put into the inbox of robot 6, which is not in the run"
+def test_a_robot_speaks_only_as_itself_with_one_key_expression_whatever_the_team():
+    """docs/faults.md, "Access control": robot i may put `robot/*/in/from/i`, its messages to any robot, and
+    only as itself. One key expression a robot, so that the policy grows as N (as N - 1 expressions a robot, N^2
+    in all, it took the router 12.7 s to load at 1000 robots)."""
+    assert puts("robot-3", to(3, 6)) and puts("robot-3", to(3, 3))  # the receivers' subscriptions decide who hears
+    assert not any(puts("robot-3", to(j, 3)) for j in (1, 2, 4, 5, 6)), "robot 3 speaks as another robot"
+    size = {n: len(json.dumps(acl.router_acl(K.prefix, list(range(1, n + 1))))) for n in (10, 100)}
+    assert size[100] < 11 * size[10], f"the policy grows faster than the team: {size}"  # 7.8x; N^2: 80x
 
 
 def test_after_a_heal_any_two_robots_may_talk_and_receivers_enforce_the_chain():
