@@ -142,9 +142,11 @@ def start_children(sc: Scenario, endpoint: str, prefix: str, out: Path, log, ext
     kids.append(_spawn("env", "services.environment", bus("env"), log, env))
     coordinator = kids[first + 1]
 
-    def joining() -> int:
-        return sum(k.name != LAUNCHER and k.proc.poll() is None and not joined.has(k.name)  # type: ignore[union-attr]
-                   for k in kids[first:])
+    pending = list(kids[first:])  # started and never joined: a few (the window), not the team
+
+    def joining() -> int:  # (looked at every 20 ms: over the whole team it made starting 1000 robots N^2)
+        pending[:] = [k for k in pending if not joined.has_joined(k.name)]  # type: ignore[union-attr]
+        return sum(k.proc.poll() is None for k in pending)
 
     if not agents:
         return kids
@@ -153,12 +155,13 @@ def start_children(sc: Scenario, endpoint: str, prefix: str, out: Path, log, ext
     try:
         for i in sc.robots.ids:
             while joined is not None and coordinator.proc.poll() is None and joining() >= JOIN_WINDOW:
-                if gone := left_early(kids[first:], joined):
+                if gone := left_early(pending, joined):
                     raise LeftEarly(gone.name)
                 time.sleep(0.02)
             try:
                 name = robot_name(i)
                 kids.append(Child(name, launcher.spawn(name, ["--id", str(i), *bus(name)])))
+                pending.append(kids[-1])
             except RuntimeError as e:
                 raise StartError(f"cannot start {name}: {e}") from None
     finally:
