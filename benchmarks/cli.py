@@ -38,6 +38,7 @@ def pss_mib(pid: int) -> float | None:
 
 
 BASELINES_UP_TO = 300  # plume-bench bus: the empty barriers' largest N by default (--baselines-up-to)
+LINEAR_BASE, LINEAR_AIM = 100, 1.5  # the largest N's CPU per robot-step against N = 100's: at most 1.5 (issue 29)
 
 
 @dataclass
@@ -174,6 +175,7 @@ def bus(a: argparse.Namespace) -> int:
           f"{'barrier/s':>9} {'HELICS/s':>9} {'full/HELICS':>11} {'barrier/full':>12} {'wall s':>7}   "
           f"CPU ms per step: env, robots (all), coordinator, recorder, router{acl_head}")
     first: float | None = None
+    per_robot_at: dict[int, float] = {}
     helics_missing = False
     with tempfile.TemporaryDirectory(prefix="plume-bench-") as tmp:
         for n in a.robots:
@@ -187,6 +189,7 @@ def bus(a: argparse.Namespace) -> int:
                                                                    "router"))
             per_robot = sum(cpu.values()) / n  # every process's CPU, robots' and the rest's, per robot and step
             first = per_robot if first is None else first
+            per_robot_at[n] = per_robot
             h = f"{helics:>9.1f} {run.rate / helics:>11.2f}" if helics else f"{'-':>9} {'-':>11}"
             b = f"{barrier:>9.1f}" if barrier else f"{'-':>9}"
             bf = f"{barrier / run.rate:>12.2f}" if barrier else f"{'-':>12}"
@@ -195,6 +198,10 @@ def bus(a: argparse.Namespace) -> int:
                   f"{per_robot / first:>8.2f} {b} {h} {bf} {run.wall:>7.1f}   {where}{with_acl}", flush=True)
     if helics_missing:
         print("(HELICS is not installed: pip install 'plume-cosim[bench]')")
+    base = LINEAR_BASE if LINEAR_BASE in per_robot_at else a.robots[0]
+    if (top := max(per_robot_at)) > base:
+        print(f"CPU per robot-step at N = {top} against N = {base}: {per_robot_at[top] / per_robot_at[base]:.2f} "
+              f"(linear growth: 1.00; the aim: at most {LINEAR_AIM})")
     return 0
 
 
