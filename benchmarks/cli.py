@@ -162,7 +162,8 @@ def _median(values: list[float]) -> float:
 
 def bus(a: argparse.Namespace) -> int:
     """Each N: our bare barrier, HELICS's empty barrier and our full step, in turn, in the same run; then the full
-    step's CPU per robot-step against the first N's, the figure that says whether the cost grows linearly."""
+    step's CPU per robot-step at the largest N against N = 100's (the first N's without 100): whether the cost
+    grows linearly."""
     from schemas.scenario import load  # noqa: PLC0415
 
     dt = load(a.scenario).clock.dt
