@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import gc
 import json
 import os
 import selectors
@@ -129,6 +130,9 @@ def serve() -> int:
     with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG: plume-up gone
     preload()
+    gc.collect()
+    gc.freeze()  # what the launcher holds is never collected in a robot: its garbage collector does not write
+    # to (and so copy) every page of the launcher's objects it inherited
 
     out = sys.stdout.fileno()
     r, w = os.pipe()
