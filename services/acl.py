@@ -15,7 +15,7 @@ robot); who may hear it is the receivers' subscriptions (robot j reads only `rob
 are *current* neighbours is enforced by the receiver, whose mailbox refuses, counts and reports a message from a
 robot that is not its neighbour in the chain in force (`services.agent.node.Mailbox.offer`). The policy was once
 `robot/j/in/from/i` for every other robot j: N - 1 key expressions a robot, N^2 in all, which at 1000 robots
-took 5.6 s to write and 12.7 s for the router to load, and made each session's admission slower.
+took 5.6 s to write and 12.7 s for the router to load (`python -m benchmarks.acl_cost`), now 0.4 and 0.9 s.
 
 A denied message is dropped at the router without a word to the sender; with RUST_LOG set to
 `zenoh::net::routing::interceptor=trace`, the router's log (plume-up's stdout) names the user, the message
