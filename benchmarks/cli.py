@@ -175,8 +175,7 @@ def bus(a: argparse.Namespace) -> int:
     print(f"{'robots':>6} {'steps/s':>8} {'RTF':>5} {'x N':>7} {'CPU ms/robot-step':>17} {'vs first':>8} "
           f"{'barrier/s':>9} {'HELICS/s':>9} {'full/HELICS':>11} {'barrier/full':>12} {'wall s':>7}   "
           f"CPU ms per step: env, robots (all), coordinator, recorder, router{acl_head}")
-    first: float | None = None
-    per_robot_at: dict[int, float] = {}
+    per_robot_at: dict[int, float] = {}  # N: CPU ms per robot-step
     helics_missing = False
     with tempfile.TemporaryDirectory(prefix="plume-bench-") as tmp:
         for n in a.robots:
@@ -189,14 +188,14 @@ def bus(a: argparse.Namespace) -> int:
             where = ", ".join(f"{cpu.get(k, 0.0):.2f}" for k in ("env", "robots", "coordinator", "recorder",
                                                                    "router"))
             per_robot = sum(cpu.values()) / n  # every process's CPU, robots' and the rest's, per robot and step
-            first = per_robot if first is None else first
             per_robot_at[n] = per_robot
             h = f"{helics:>9.1f} {run.rate / helics:>11.2f}" if helics else f"{'-':>9} {'-':>11}"
             b = f"{barrier:>9.1f}" if barrier else f"{'-':>9}"
             bf = f"{barrier / run.rate:>12.2f}" if barrier else f"{'-':>12}"
             with_acl = acl_columns(n, a, Path(tmp), run) if a.acl else ""
             print(f"{n:>6} {run.rate:>8.1f} {run.rate * dt:>5.2f} {run.rate * n:>7.0f} {per_robot:>17.3f} "
-                  f"{per_robot / first:>8.2f} {b} {h} {bf} {run.wall:>7.1f}   {where}{with_acl}", flush=True)
+                  f"{per_robot / per_robot_at[a.robots[0]]:>8.2f} {b} {h} {bf} {run.wall:>7.1f}   {where}{with_acl}",
+                  flush=True)
     if helics_missing:
         print("(HELICS is not installed: pip install 'plume-cosim[bench]')")
     base = LINEAR_BASE if LINEAR_BASE in per_robot_at else a.robots[0]

@@ -18,7 +18,7 @@ import msgspec
 
 from recordings.mcap_io import Recording
 from schemas import messages as m
-from schemas.keys import RECORDER, participants, robot_name
+from schemas.keys import RECORDER, participants, robot_id, robot_name
 
 
 @dataclass
@@ -66,7 +66,17 @@ def summarise(rec: Recording, expected: set[str], wall_s: float) -> tuple[dict, 
             d[e].pop("series", None)
     d.pop("metadata", None)
     return ({"recording": str(rec.path), "published": c.published, "recorded": c.recorded, "differ": c.differ,
-             "no_stats_from": c.silent, "wall_s": round(wall_s, 2), "analysis": d}, table(a))
+             "no_stats_from": c.silent, "wall_s": round(wall_s, 2), "robot_cpu_ready_ms": robot_cpu_ready_ms(rec),
+             "analysis": d}, table(a))
+
+
+def robot_cpu_ready_ms(rec: Recording) -> float | None:
+    """The median robot's CPU (ms, all its threads) from its start until it had joined the run, from the Stats:
+    what starting one more robot costs (None without robots' Stats)."""
+    import statistics  # noqa: PLC0415
+
+    ready = [st.cpu_ready_s for st in rec.decoded("stats", m.Stats) if robot_id(st.source) is not None]
+    return round(1e3 * statistics.median(ready), 1) if ready else None
 
 
 def complete(s: dict) -> bool:
@@ -81,6 +91,8 @@ def print_summary(s: dict, text: str) -> None:
         who = ", ".join(s["no_stats_from"][:8]) + (" ..." if len(s["no_stats_from"]) > 8 else "")
         print(f"            no Stats from {who}: their keys were checked against what their receivers counted")
     print(f"wall time   {s['wall_s']:.1f} s{_phases_text(s.get('phases_s'))}")
+    if s.get("robot_cpu_ready_ms") is not None:
+        print(f"            a robot's CPU until it had joined: {s['robot_cpu_ready_ms']:.0f} ms (the median robot)")
 
 
 def phases(wall: float, first_tick: float | None, stop: float | None, summary: float) -> dict[str, float] | None:

@@ -97,7 +97,7 @@ def test_a_robot_speaks_only_as_itself_with_one_key_expression_whatever_the_team
     assert puts("robot-3", to(3, 6)) and puts("robot-3", to(3, 3))  # the receivers' subscriptions decide who hears
     assert not any(puts("robot-3", to(j, 3)) for j in (1, 2, 4, 5, 6)), "robot 3 speaks as another robot"
     size = {n: len(json.dumps(acl.router_acl(K.prefix, list(range(1, n + 1))))) for n in (10, 100)}
-    assert size[100] < 11 * size[10], f"the policy grows faster than the team: {size}"  # 7.8x; N^2: 80x
+    assert size[100] < 9 * size[10], f"the policy grows faster than the team: {size}"  # 7.8x; N^2: about 80x
 
 
 def test_after_a_heal_any_two_robots_may_talk_and_receivers_enforce_the_chain():

@@ -68,6 +68,9 @@ def test_up_from_python_returns_the_recording_and_the_summary_of_plume_up_json(t
     ph = s["phases_s"]  # where the wall time went: the start, the steps, the end add up to it; then the summary
     assert min(ph.values()) >= 0 and ph["steps"] > 0 and ph["summary"] > 0
     assert abs(ph["start"] + ph["steps"] + ph["end"] - s["wall_s"]) <= 0.03, ph  # three values rounded to 0.01
+    # a forked robot's CPU until it joined: measured 27 to 39 ms (300 and 1000 robots); 200 ms when each robot
+    # imported numpy itself, which this bound catches
+    assert 0 < s["robot_cpu_ready_ms"] < 120, s["robot_cpu_ready_ms"]
     ref = simulate(scn.with_overrides(scn.load("paper-multi"), robots=3, t_end=2.0 + DURATION))
     assert _truth_identical(r.recording, ref), "up()'s /truth differs from plume-sim's"
 
